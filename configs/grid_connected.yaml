@@ -1,0 +1,32 @@
+# Grid-connected case study: IEEE 33-bus (case33bw), PCC at bus 0 as the slack.
+# DG table of the paper (Q_DG of the GFL units read as 0.3 MVAr, see README "Modelling choices").
+mode: grid_connected
+dt_s: 0.01
+episode_steps: 600
+min_base: 0.01
+network:
+  load_scale: 1.0
+  slack_vm_pu: 1.0
+dgs:
+  - {name: DG1, kind: gfm, bus: 5,  p_mw: 0.8, q_mvar: 0.6}
+  - {name: DG2, kind: gfl, bus: 12, p_mw: 0.4, p_min_mw: 0.3, p_max_mw: 0.5, q_mvar: 0.3, q_min_mvar: 0.0, q_max_mvar: 0.35}
+  - {name: DG3, kind: gfm, bus: 24, p_mw: 0.8, q_mvar: 0.6}
+  - {name: DG4, kind: gfl, bus: 17, p_mw: 0.4, p_min_mw: 0.3, p_max_mw: 0.5, q_mvar: 0.3, q_min_mvar: 0.0, q_max_mvar: 0.35}
+  - {name: DG5, kind: gfl, bus: 32, p_mw: 0.4, p_min_mw: 0.0, p_max_mw: 0.8, q_mvar: 0.3, q_min_mvar: -0.6, q_max_mvar: 0.6}
+tertiary:
+  method: table
+  period_steps: 0
+load:
+  # Total fluctuation (t_s, dP_MW, dQ_MVAr): the 2 s - 4 s plateau drives DG2 and DG4 to 0.5 MW.
+  profile: ramp
+  ramp:
+    points:
+      - [0.0, 0.0, 0.0]
+      - [0.5, 0.0, 0.0]
+      - [1.5, 0.6, 0.25]
+      - [2.0, 1.3, 0.5]
+      - [4.0, 1.3, 0.5]
+      - [4.5, 0.4, 0.2]
+powerflow:
+  tol_pu: 1.0e-10
+  max_iter: 60

@@ -1,0 +1,6 @@
+"""rhpc-env: RL environment for resilient hierarchical power control of hybrid GFL/GFM microgrids."""
+
+from rhpc_env.config import ConfigError, ScenarioConfig, load_config
+
+__all__ = ["ConfigError", "ScenarioConfig", "load_config"]
+__version__ = "0.1.0"

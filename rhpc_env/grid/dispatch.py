@@ -1,0 +1,109 @@
+"""Tertiary dispatch: the DGs' base setpoints P_DG, Q_DG and the scheduled PCC exchange.
+
+Two methods (``tertiary.method``):
+
+* ``table``: the paper's table setpoints. A power flow at the forecast load then fixes what the
+  table leaves open so that every episode starts balanced at x = 0: grid-connected, the scheduled
+  PCC exchange is the slack's import; islanded, the GFM setpoints are their table values plus
+  their droop share of the forecast mismatch (what they would supply at the forecast load).
+* ``opf``: pandapower's ``runopp`` minimises the DGs' quadratic cost curves (config
+  ``cost_c1_per_mwh``, ``cost_c2_per_mw2h``, plus a small ``Q_COST`` on Q^2 so that reactive
+  output is spread; the PCC import at ``PCC_COST_PER_MWH``) within the table's limits and the
+  feeder's voltage limits. Islanded, the OPF balances load plus losses with no PCC: the reference GFM
+  stands in for the slack and carries its own cost and limits.
+
+Either way a base |P_DG| or |Q_DG| below ``min_base`` (the standardized increment would blow up)
+or an infeasible OPF raises :class:`DispatchError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandapower as pp
+
+from rhpc_env.config import ScenarioConfig
+from rhpc_env.grid.network import make_net
+from rhpc_env.grid.powerflow import FeederModel, build_feeder, solve
+
+PCC_COST_PER_MWH = 30.0
+Q_COST = 1.0  # small quadratic cost on reactive output, so the OPF spreads Q instead of piling it
+
+
+class DispatchError(RuntimeError):
+    """The tertiary dispatch has no feasible or usable solution for this scenario."""
+
+
+@dataclass(frozen=True)
+class Dispatch:
+    """Base setpoints per DG (n_dg,) and the scheduled PCC exchange (0 when islanded)."""
+
+    p_dg_mw: np.ndarray
+    q_dg_mvar: np.ndarray
+    p_pcc_mw: float
+    q_pcc_mvar: float
+    method: str
+
+
+def dispatch(
+    cfg: ScenarioConfig,
+    feeder: FeederModel | None = None,
+    p_load_mw: np.ndarray | None = None,
+    q_load_mvar: np.ndarray | None = None,
+) -> Dispatch:
+    """Run the tertiary dispatch at a load (per bus, MW/MVAr; default the forecast load)."""
+    feeder = feeder or build_feeder(cfg)
+    p_load = feeder.base_p_load_mw if p_load_mw is None else p_load_mw
+    q_load = feeder.base_q_load_mvar if q_load_mvar is None else q_load_mvar
+    if cfg.tertiary.method == "opf":
+        p, q = _opf_setpoints(cfg, p_load, q_load)
+    else:
+        p = np.array([dg.p_mw for dg in cfg.dgs])
+        q = np.array([dg.q_mvar for dg in cfg.dgs])
+    result = solve(feeder, p_load[None], q_load[None], p[None], q[None])
+    if not result.converged[0]:
+        raise DispatchError("power flow at the forecast load does not converge")
+    if cfg.islanded:
+        p, q = result.p_dg_mw[0], result.q_dg_mvar[0]
+    out = Dispatch(p_dg_mw=p, q_dg_mvar=q, p_pcc_mw=float(result.p_pcc_mw[0]),
+                   q_pcc_mvar=float(result.q_pcc_mvar[0]), method=cfg.tertiary.method)
+    _check_bases(cfg, out)
+    return out
+
+
+def _check_bases(cfg: ScenarioConfig, out: Dispatch) -> None:
+    for i, dg in enumerate(cfg.dgs):
+        for name, value in (("P_DG", out.p_dg_mw[i]), ("Q_DG", out.q_dg_mvar[i])):
+            if abs(value) < cfg.min_base:
+                raise DispatchError(
+                    f"{out.method} dispatch gives {dg.name} {name} = {value:.4g}, below "
+                    f"min_base = {cfg.min_base}; the standardized increment needs |base| >= min_base"
+                )
+
+
+def _opf_setpoints(
+    cfg: ScenarioConfig, p_load: np.ndarray, q_load: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    net = make_net(cfg)
+    net.load["p_mw"] = p_load[net.load.bus.values]
+    net.load["q_mvar"] = q_load[net.load.bus.values]
+    net.poly_cost.drop(net.poly_cost.index, inplace=True)
+    for i, dg in enumerate(cfg.dgs):
+        pp.create_poly_cost(net, i, "sgen", cp1_eur_per_mw=dg.cost_c1_per_mwh,
+                            cp2_eur_per_mw2=dg.cost_c2_per_mw2h, cq2_eur_per_mvar2=Q_COST)
+    if cfg.islanded:
+        ref = cfg.reference_index
+        # The ext_grid carries only the reference GFM's droop share: none at the dispatch.
+        net.ext_grid.loc[0, ["min_p_mw", "max_p_mw", "min_q_mvar", "max_q_mvar"]] = 0.0
+        net.sgen.loc[ref, "controllable"] = True
+    else:
+        pp.create_poly_cost(net, 0, "ext_grid", cp1_eur_per_mw=PCC_COST_PER_MWH)
+    try:
+        pp.runopp(net, numba=False, verbose=False)
+    except pp.optimal_powerflow.OPFNotConverged as err:
+        raise DispatchError(
+            f"OPF is infeasible for mode {cfg.mode!r} at load {p_load.sum():.3f} MW: the DG "
+            "limits cannot cover load plus losses"
+        ) from err
+    return net.res_sgen.p_mw.values.copy(), net.res_sgen.q_mvar.values.copy()
