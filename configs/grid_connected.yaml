@@ -28,5 +28,5 @@ load:
       - [4.0, 1.3, 0.5]
       - [4.5, 0.4, 0.2]
 powerflow:
-  tol_pu: 1.0e-10
+  tol_pu: 1.0e-9
   max_iter: 60

@@ -30,5 +30,5 @@ load:
       - [4.0, 0.1, 0.05]
       - [4.5, -0.4, -0.15]
 powerflow:
-  tol_pu: 1.0e-10
+  tol_pu: 1.0e-9
   max_iter: 60

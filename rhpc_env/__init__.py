@@ -1,4 +1,4 @@
-"""rhpc-env: RL environment for resilient hierarchical power control of hybrid GFL/GFM microgrids."""
+"""rhpc-env: an RL environment for resilient hierarchical power control of GFL/GFM microgrids."""
 
 from rhpc_env.config import ConfigError, ScenarioConfig, load_config
 

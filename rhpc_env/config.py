@@ -128,7 +128,7 @@ class LoadConfig:
 class PowerFlowConfig:
     """Fixed-point AC power flow: tolerance on the voltage update (pu) and the iteration cap."""
 
-    tol_pu: float = 1e-10
+    tol_pu: float = 1e-9
     max_iter: int = 60
 
 
@@ -297,7 +297,8 @@ def build_dataclass(tp: Any, value: Any, path: str = "") -> Any:
             return tuple(build_dataclass(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
         if len(value) != len(args):
             raise ConfigError(f"{path}: expected a list of {len(args)} items, got {len(value)}")
-        return tuple(build_dataclass(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+        items = enumerate(zip(args, value, strict=True))
+        return tuple(build_dataclass(a, v, f"{path}[{i}]") for i, (a, v) in items)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{path or 'config'}: expected a mapping, got {type(value).__name__}")
@@ -412,7 +413,8 @@ def validate(cfg: ScenarioConfig) -> None:
            f"must be >= 0, got {cfg.tertiary.period_steps}")
     _validate_load(cfg.load)
     pf = cfg.powerflow
-    _check(0 < pf.tol_pu <= 1e-4, "powerflow.tol_pu", f"allowed range is (0, 1e-4], got {pf.tol_pu}")
+    _check(0 < pf.tol_pu <= 1e-4, "powerflow.tol_pu",
+           f"allowed range is (0, 1e-4], got {pf.tol_pu}")
     _check(1 <= pf.max_iter <= 10_000, "powerflow.max_iter",
            f"allowed range is [1, 10000], got {pf.max_iter}")
     _validate_control(cfg)
@@ -434,7 +436,8 @@ def _validate_control(cfg: ScenarioConfig) -> None:
     att = ctl.attention
     _check(1 <= att.window <= 1000, "control.attention.window",
            f"allowed range is [1, 1000], got {att.window}")
-    _check(0 < att.gamma <= 1, "control.attention.gamma", f"allowed range is (0, 1], got {att.gamma}")
+    _check(0 < att.gamma <= 1, "control.attention.gamma",
+           f"allowed range is (0, 1], got {att.gamma}")
     for i, s in enumerate(att.sigma):
         _check_nonnegative(s, f"control.attention.sigma[{i}]")
 
@@ -448,7 +451,8 @@ def _validate_cyber(cfg: ScenarioConfig) -> None:
         _check(edge[0] != edge[1], f"comm.edges[{i}]", "a link needs two different DGs")
     _check(0 <= comm.tau_max_s <= 100 * cfg.dt_s, "comm.tau_max_s",
            f"allowed range is [0, {100 * cfg.dt_s}] (100 steps), got {comm.tau_max_s}")
-    _check(0 <= comm.loss_prob < 1, "comm.loss_prob", f"allowed range is [0, 1), got {comm.loss_prob}")
+    _check(0 <= comm.loss_prob < 1, "comm.loss_prob",
+           f"allowed range is [0, 1), got {comm.loss_prob}")
     _check(0 <= comm.pcc_loss_prob <= 1, "comm.pcc_loss_prob",
            f"allowed range is [0, 1], got {comm.pcc_loss_prob}")
     fdi = cfg.fdi
@@ -476,7 +480,7 @@ def _validate_load(load: LoadConfig) -> None:
     _check(len(times) >= 1, "load.ramp.points", "at least one breakpoint is required")
     for i, p in enumerate(load.ramp.points):
         _check(all(math.isfinite(v) for v in p), f"load.ramp.points[{i}]", "values must be finite")
-    _check(all(b > a for a, b in zip(times, times[1:])), "load.ramp.points",
+    _check(all(b > a for a, b in zip(times, times[1:], strict=False)), "load.ramp.points",
            "breakpoint times must be strictly increasing")
     _check(times[0] >= 0, "load.ramp.points[0]", f"time must be >= 0, got {times[0]}")
     ou = load.ou
@@ -494,7 +498,7 @@ def _validate_load(load: LoadConfig) -> None:
 
 
 def config_dir() -> Path:
-    """The ``configs/`` folder: beside the package in a checkout, ``rhpc_env.configs`` in a wheel."""
+    """The ``configs/`` folder: beside the package in a checkout, else ``rhpc_env.configs``."""
     checkout = Path(__file__).resolve().parent.parent / "configs"
     if checkout.is_dir():
         return checkout

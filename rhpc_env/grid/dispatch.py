@@ -9,8 +9,8 @@ Two methods (``tertiary.method``):
 * ``opf``: pandapower's ``runopp`` minimises the DGs' quadratic cost curves (config
   ``cost_c1_per_mwh``, ``cost_c2_per_mw2h``, plus a small ``Q_COST`` on Q^2 so that reactive
   output is spread; the PCC import at ``PCC_COST_PER_MWH``) within the table's limits and the
-  feeder's voltage limits. Islanded, the OPF balances load plus losses with no PCC: the reference GFM
-  stands in for the slack and carries its own cost and limits.
+  feeder's voltage limits. Islanded, the OPF balances load plus losses with no PCC: the
+  reference GFM stands in for the slack and carries its own cost and limits.
 
 Either way a base |P_DG| or |Q_DG| below ``min_base`` (the standardized increment would blow up)
 or an infeasible OPF raises :class:`DispatchError`.
@@ -78,7 +78,7 @@ def _check_bases(cfg: ScenarioConfig, out: Dispatch) -> None:
             if abs(value) < cfg.min_base:
                 raise DispatchError(
                     f"{out.method} dispatch gives {dg.name} {name} = {value:.4g}, below "
-                    f"min_base = {cfg.min_base}; the standardized increment needs |base| >= min_base"
+                    f"min_base = {cfg.min_base}; the standardized increment needs a larger base"
                 )
 
 

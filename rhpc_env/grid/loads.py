@@ -6,7 +6,7 @@ other members (one seed, one trajectory, alone or in a batch). Past the sampled 
 value is held.
 
 * ``ramp``: piecewise-linear breakpoints (t, dP, dQ), the paper-style case-study profiles.
-* ``ou``: Ornstein-Uhlenbeck, x(k+1) = x(k) + clip(-theta x(k) dt + sigma sqrt(dt) n(k), +-max_step);
+* ``ou``: Ornstein-Uhlenbeck, x(k+1) = x(k) + clip(-theta x dt + sigma sqrt(dt) n(k), +-max_step);
   the clip is the paper's Assumption 1 (bounded load rate).
 * ``ramp+ou``: the two summed (Assumption 1 then holds with the ramp's slope added).
 * ``csv``: a file with a header ``t_s,dp_mw,dq_mvar``, linearly interpolated.
@@ -84,7 +84,9 @@ class LoadProfile:
         return out
 
 
-def spread(total: np.ndarray, base_p: np.ndarray, base_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def spread(
+    total: np.ndarray, base_p: np.ndarray, base_q: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-bus loads (..., n_bus) from totals (..., 2): base plus the total split by base share."""
     share_p = base_p / base_p.sum()
     share_q = base_q / base_q.sum()

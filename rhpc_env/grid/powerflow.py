@@ -42,17 +42,20 @@ class FeederModel:
     sn_mva: float
     n_bus: int
     slack_bus: int
-    pq_buses: np.ndarray  # (n_bus - 1,) the non-slack buses, in order
+    pq_buses: np.ndarray  # (n_pq,) the non-slack buses, in order
     ybus: np.ndarray  # (n_bus, n_bus) complex, pu, pandapower's bus order = bus index
-    zt_ll: np.ndarray  # (n_pq, n_pq) complex, transpose of Y_LL^-1
-    v_nl: np.ndarray  # (n_pq,) complex, no-load voltages of the PQ buses
+    z_ext: np.ndarray  # (n_pq, n_pq + 1): [Z_LL^T | Z_LL^T y_s V_s], last column: V_s (Y_s . V)
+    v_nl_ext: np.ndarray  # (n_pq + 1,): no-load PQ voltages, and that column's constant
     v_slack: complex
     dg_bus: np.ndarray  # (n_dg,) int
     is_gfm: np.ndarray  # (n_dg,) bool
     reference: int  # index of the reference GFM (islanded slack), -1 when grid-connected
     share_p: np.ndarray  # (n_dg,) droop weight of each DG in the P mismatch (0 for GFL)
     share_q: np.ndarray  # (n_dg,) likewise for Q
-    share_incidence: np.ndarray  # (n_dg, n_pq) where each DG's droop share is injected
+    dg_to_pq: np.ndarray  # (n_dg, n_pq) 1/sn_mva where a DG injects at a PQ bus (none on slack)
+    load_to_pq: np.ndarray  # (n_bus, n_pq) 1/sn_mva selecting the PQ buses' loads
+    share_conj: np.ndarray  # (2, n_pq) conj-space injection (pu) per pu of (m_P, m_Q)
+    share_pq_total: np.ndarray  # (2,) the droop shares' total injected at PQ buses
     inv_droop_sum_mw_per_hz: float  # sum_i 1/m_p,i over the GFMs
     base_p_load_mw: np.ndarray  # (n_bus,) forecast load per bus (scaled)
     base_q_load_mvar: np.ndarray  # (n_bus,)
@@ -109,11 +112,13 @@ def build_feeder(cfg: ScenarioConfig) -> FeederModel:
     n_bus = len(net.bus)
     order = lookup[net.bus.index.values]
     ybus = np.asarray(ppc["Ybus"].toarray())[np.ix_(order, order)]
+    base = float(net.sn_mva)
     slack = int(net.ext_grid.bus.iloc[0])
     pq = np.array([b for b in range(n_bus) if b != slack])
-    z_ll = np.linalg.inv(ybus[np.ix_(pq, pq)])
+    zt = np.linalg.inv(ybus[np.ix_(pq, pq)]).T
     v_slack = complex(cfg.network.slack_vm_pu)
-    v_nl = -z_ll @ ybus[pq, slack] * v_slack
+    y_s = ybus[slack, pq]
+    v_nl = -(ybus[pq, slack] * v_slack) @ zt
     is_gfm = np.array([dg.kind == "gfm" for dg in cfg.dgs])
     inv_mp = np.where(is_gfm, [1.0 / dg.droop_p_hz_per_mw for dg in cfg.dgs], 0.0)
     inv_nq = np.where(is_gfm, [1.0 / dg.droop_q_pu_per_mvar for dg in cfg.dgs], 0.0)
@@ -122,14 +127,20 @@ def build_feeder(cfg: ScenarioConfig) -> FeederModel:
     np.add.at(base_p, net.load.bus.values, net.load.p_mw.values)
     np.add.at(base_q, net.load.bus.values, net.load.q_mvar.values)
     islanded = cfg.islanded
+    share_p = inv_mp / inv_mp.sum() if islanded else np.zeros(len(cfg.dgs))
+    share_q = inv_nq / inv_nq.sum() if islanded else np.zeros(len(cfg.dgs))
+    dg_bus = np.array([dg.bus for dg in cfg.dgs])
+    on_pq = (dg_bus[:, None] == pq[None, :]).astype(float)  # (n_dg, n_pq)
     return FeederModel(
-        islanded=islanded, sn_mva=float(net.sn_mva), n_bus=n_bus, slack_bus=slack, pq_buses=pq,
-        ybus=ybus, zt_ll=np.ascontiguousarray(z_ll.T), v_nl=v_nl, v_slack=v_slack,
-        dg_bus=np.array([dg.bus for dg in cfg.dgs]), is_gfm=is_gfm,
-        reference=cfg.reference_index if islanded else -1,
-        share_p=inv_mp / inv_mp.sum() if islanded else np.zeros(len(cfg.dgs)),
-        share_q=inv_nq / inv_nq.sum() if islanded else np.zeros(len(cfg.dgs)),
-        share_incidence=_pq_incidence(np.array([dg.bus for dg in cfg.dgs]), pq),
+        islanded=islanded, sn_mva=base, n_bus=n_bus, slack_bus=slack, pq_buses=pq, ybus=ybus,
+        z_ext=np.ascontiguousarray(np.column_stack([zt, zt @ y_s * v_slack])),
+        v_nl_ext=np.append(v_nl, (v_nl @ y_s + ybus[slack, slack] * v_slack) * v_slack),
+        v_slack=v_slack, dg_bus=dg_bus, is_gfm=is_gfm,
+        reference=cfg.reference_index if islanded else -1, share_p=share_p, share_q=share_q,
+        dg_to_pq=on_pq / base,
+        load_to_pq=(np.arange(n_bus)[:, None] == pq[None, :]).astype(float) / base,
+        share_conj=np.stack([share_p @ on_pq, -1j * (share_q @ on_pq)]),
+        share_pq_total=np.array([(share_p @ on_pq).sum(), (share_q @ on_pq).sum()]),
         inv_droop_sum_mw_per_hz=float(inv_mp.sum()),
         base_p_load_mw=base_p, base_q_load_mvar=base_q,
         tol_pu=cfg.powerflow.tol_pu, max_iter=cfg.powerflow.max_iter,
@@ -149,92 +160,93 @@ def solve(
     q_set_mvar: np.ndarray,
     v_start: np.ndarray | None = None,
 ) -> PowerFlowResult:
-    """Solve B power flows: loads (B, n_bus) and DG setpoints (B, n_dg) to a :class:`PowerFlowResult`.
+    """Solve B power flows from loads (B, n_bus) and DG setpoints (B, n_dg).
 
     ``p_set_mw``/``q_set_mvar`` are the DGs' commanded injections (GFL setpoints already clipped to
     their limits); in islanded mode the GFMs add their droop share of the mismatch on top.
+    ``v_start`` (B, n_bus) complex warm-starts the iteration (default: flat start).
     """
     batch = p_load_mw.shape[0]
-    base = model.sn_mva
-    pq = model.pq_buses
-    v = flat_start(model, batch) if v_start is None else v_start.copy()
-    v[:, model.slack_bus] = model.v_slack
     s_set = p_set_mw + 1j * q_set_mvar
-    s_fixed = -(p_load_mw + 1j * q_load_mvar) / base
-    np.add.at(s_fixed, (slice(None), model.dg_bus), s_set / base)
-    s_fixed_pq = s_fixed[:, pq]
-    demand = (p_load_mw.sum(-1) + 1j * q_load_mvar.sum(-1)) - s_set.sum(-1)  # (B,)
-    mismatch = np.zeros(batch, dtype=complex)
-    v_pq = v[:, pq]
+    s_load = p_load_mw + 1j * q_load_mvar
+    # Conjugate PQ injections in pu: the iteration reads conj(S / V) = conj(S) / conj(V).
+    cs_fixed = np.conj(s_set @ model.dg_to_pq - s_load @ model.load_to_pq)
+    cs = cs_fixed
+    n_pq = len(model.pq_buses)
+    out = np.empty((batch, n_pq + 1), dtype=complex)  # PQ voltages, then V_s times slack current
+    if v_start is None:
+        out[:, :n_pq] = model.v_slack
+    else:
+        out[:, :n_pq] = v_start[:, model.pq_buses]
+        out[:, n_pq] = v_start @ model.ybus[model.slack_bus] * model.v_slack
+    mismatch = np.zeros((batch, 2))  # (m_P, m_Q) in pu
+    if model.islanded:
+        # load + losses - setpoints = slack injection + (its bus's load - reference setpoint)
+        #                             + the droop shares injected at the PQ buses.
+        offset = (s_load[:, model.slack_bus] - s_set[:, model.reference]) / model.sn_mva
+        if v_start is not None:  # start from the mismatch at the warm-start voltages
+            mismatch = _islanded_mismatch(model, out, mismatch, offset) / (
+                1.0 - model.share_pq_total)
+            cs = cs_fixed + mismatch @ model.share_conj
     tol = model.tol_pu
-    converged = np.zeros(batch, dtype=bool)
     iterations = 0
+    prev = out
     with np.errstate(all="ignore"):
-        for iterations in range(1, model.max_iter + 1):
-            s_pq = s_fixed_pq
+        for iterations in range(1, model.max_iter + 1):  # noqa: B007 (the count is reported)
+            prev = out
+            out = (cs / np.conj(out[:, :n_pq])) @ model.z_ext
+            out += model.v_nl_ext
             if model.islanded:
-                s_pq = s_fixed_pq + _split(mismatch, model) @ model.share_incidence / base
-            v_new = np.conj(s_pq / v_pq) @ model.zt_ll + model.v_nl
-            step = np.abs(v_new - v_pq).max(-1)
-            v_pq = v_new
-            if model.islanded:
-                v[:, pq] = v_pq
-                losses = (v * np.conj(v @ model.ybus.T)).sum(-1) * base
-                new_mismatch = demand + losses
-                step = np.maximum(step, np.abs(new_mismatch - mismatch) / base)
-                mismatch = new_mismatch
-            converged = step < tol
-            if converged.all():
+                mismatch = _islanded_mismatch(model, out, mismatch, offset)
+                cs = cs_fixed + mismatch @ model.share_conj
+            if np.abs(out - prev).max() < tol:
                 break
-    v[:, pq] = v_pq
-    return _result(model, v, p_load_mw, q_load_mvar, s_set, mismatch, converged, iterations)
+        converged = np.abs(out - prev).max(-1) < tol  # NaN rows compare False
+    return _result(model, out, s_load, s_set, mismatch * model.sn_mva, converged, iterations)
 
 
-def _pq_incidence(dg_bus: np.ndarray, pq_buses: np.ndarray) -> np.ndarray:
-    """(n_dg, n_pq) 0/1 matrix placing each DG's injection on its PQ bus (none on the slack)."""
-    inc = np.zeros((len(dg_bus), len(pq_buses)))
-    for i, bus in enumerate(dg_bus):
-        inc[i, pq_buses == bus] = 1.0
-    return inc
+def _islanded_mismatch(
+    model: FeederModel, out: np.ndarray, mismatch: np.ndarray, offset: np.ndarray
+) -> np.ndarray:
+    """(B, 2) next mismatch estimate (pu) at the voltages of ``out`` (last column: V_s Y_s . V).
 
-
-def _split(mismatch: np.ndarray, model: FeederModel) -> np.ndarray:
-    """(B, n_dg) complex droop shares of a complex mismatch m_P + j m_Q."""
-    return mismatch.real[:, None] * model.share_p + 1j * mismatch.imag[:, None] * model.share_q
+    Its gain is only the losses' sensitivity: the shares injected at the PQ buses are counted
+    with the current estimate and cancel what the slack no longer supplies.
+    """
+    s_slack = np.conj(out[:, -1]) + offset
+    return s_slack.view(np.float64).reshape(-1, 2) + mismatch * model.share_pq_total
 
 
 def _result(
     model: FeederModel,
-    v: np.ndarray,
-    p_load: np.ndarray,
-    q_load: np.ndarray,
+    out: np.ndarray,
+    s_load: np.ndarray,
     s_set: np.ndarray,
     mismatch: np.ndarray,
     converged: np.ndarray,
     iterations: int,
 ) -> PowerFlowResult:
-    base = model.sn_mva
-    finite = np.isfinite(v).all(-1)
-    converged = converged & finite
-    with np.errstate(all="ignore"):
-        s_inj = v * np.conj(v @ model.ybus.T) * base  # (B, n_bus) net injection, MW + j MVAr
-    s_dg = s_set.copy()
-    slack_load = p_load[:, model.slack_bus] + 1j * q_load[:, model.slack_bus]
-    s_slack = s_inj[:, model.slack_bus] + slack_load  # what the slack element supplies
-    losses = s_inj.sum(-1)
+    batch = out.shape[0]
+    v = np.empty((batch, model.n_bus), dtype=complex)
+    v[:, model.pq_buses] = out[:, :-1]
+    v[:, model.slack_bus] = model.v_slack
+    # What the slack element supplies: its bus injection plus the load on its bus.
+    s_slack = np.conj(out[:, -1]) * model.sn_mva + s_load[:, model.slack_bus]
     if model.islanded:
-        s_dg = s_dg + _split(mismatch, model)
+        s_dg = s_set + mismatch[:, :1] * model.share_p + 1j * mismatch[:, 1:] * model.share_q
         s_dg[:, model.reference] = s_slack  # the slack bus is the reference GFM's
-        s_pcc = np.zeros(v.shape[0], dtype=complex)
-        freq = -mismatch.real / model.inv_droop_sum_mw_per_hz
+        s_pcc = np.zeros(batch, dtype=complex)
+        freq = -mismatch[:, 0] / model.inv_droop_sum_mw_per_hz
     else:
+        s_dg = s_set
         s_pcc = s_slack
-        mismatch = np.zeros_like(mismatch)
-        freq = np.zeros(v.shape[0])
+        freq = np.zeros(batch)
+    losses = s_dg.sum(-1) + s_pcc - s_load.sum(-1)
     return PowerFlowResult(
-        vm_pu=np.abs(v), va_degree=np.degrees(np.angle(v)),
+        vm_pu=np.abs(v), va_degree=np.angle(v, deg=True),
         p_dg_mw=s_dg.real, q_dg_mvar=s_dg.imag, p_pcc_mw=s_pcc.real, q_pcc_mvar=s_pcc.imag,
-        p_load_mw=p_load, q_load_mvar=q_load, p_loss_mw=losses.real, q_loss_mvar=losses.imag,
-        mismatch_p_mw=mismatch.real, mismatch_q_mvar=mismatch.imag, freq_dev_hz=freq,
+        p_load_mw=s_load.real, q_load_mvar=s_load.imag,
+        p_loss_mw=losses.real, q_loss_mvar=losses.imag,
+        mismatch_p_mw=mismatch[:, 0], mismatch_q_mvar=mismatch[:, 1], freq_dev_hz=freq,
         converged=converged, iterations=iterations, v_complex=v,
     )
