@@ -1,0 +1,89 @@
+"""Communication graph: construction, Assumption 2 and r-robustness."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from rhpc_env.config import ConfigError, load_config
+from rhpc_env.cyber.graph import build_graph, check_assumption2, r_robustness
+
+
+def with_comm(cfg, **changes):
+    return cfg.replace(comm=dataclasses.replace(cfg.comm, **changes))
+
+
+def test_default_graph_passes_assumption2_and_is_3_robust(scenario):
+    g = build_graph(scenario)
+    assert g.names == ("DG1", "DG2", "DG3", "DG4", "DG5")
+    assert g.adj.sum() == 18 and np.array_equal(g.adj, g.adj.T)  # 9 undirected edges
+    assert not g.adj[1, 4] and not g.adj[4, 1]  # DG2-DG5 is the one missing pair
+    np.testing.assert_array_equal(g.pinned, [True, False, True, False, False])
+    assert r_robustness(g.adj) == 3
+
+
+def test_isolated_gfl_raises_naming_it():
+    cfg = load_config("islanded")
+    edges = tuple(e for e in cfg.comm.edges if "DG5" not in e)
+    with pytest.raises(ConfigError, match=r"comm\.edges.*'DG5'"):
+        build_graph(with_comm(cfg, edges=edges))
+
+
+def test_directed_edges_and_gfl_reachability():
+    cfg = load_config("islanded")
+    # DG1 -> DG2 -> DG4, DG3 -> DG5, DG1 <-> DG3: all reachable
+    ok = (("DG1", "DG2"), ("DG2", "DG4"), ("DG3", "DG5"), ("DG1", "DG3"), ("DG3", "DG1"))
+    g = build_graph(with_comm(cfg, edges=ok, directed=True))
+    assert g.adj[1, 0] and not g.adj[0, 1]  # DG2 receives from DG1, not the reverse
+    assert (0, 1) in g.edges and (1, 0) not in g.edges
+    # reversing DG2 -> DG4 leaves DG4 with no incoming path from a GFM
+    bad = (("DG1", "DG2"), ("DG4", "DG2"), ("DG3", "DG5"), ("DG1", "DG3"))
+    with pytest.raises(ConfigError, match="DG4"):
+        build_graph(with_comm(cfg, edges=bad, directed=True))
+
+
+def test_gfm_unreachable_from_scada():
+    cfg = load_config("islanded")
+    cfg = cfg.replace(control=dataclasses.replace(cfg.control, pinned=("DG1",)))
+    # DG3 only talks to GFLs: no SCADA -> DG1 -> DG3 chain over GFM links
+    edges = (("DG1", "DG2"), ("DG2", "DG3"), ("DG3", "DG4"), ("DG4", "DG5"))
+    with pytest.raises(ConfigError, match=r"comm\.edges.*GFM 'DG3'"):
+        build_graph(with_comm(cfg, edges=edges))
+    # with a DG1-DG3 link it holds
+    build_graph(with_comm(cfg, edges=edges + (("DG1", "DG3"),)))
+
+
+def test_check_assumption2_direct():
+    adj = np.zeros((3, 3), bool)
+    adj[1, 0] = True  # 0 -> 1
+    names = ("A", "B", "C")
+    is_gfm = np.array([True, False, False])
+    with pytest.raises(ConfigError, match="'C'"):
+        check_assumption2(adj, is_gfm, is_gfm, names)
+    adj[2, 1] = True  # 1 -> 2: C reached through the GFL B
+    check_assumption2(adj, is_gfm, is_gfm, names)
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 7])
+def test_complete_graph_robustness(n):
+    assert r_robustness(~np.eye(n, dtype=bool)) == math.ceil(n / 2)
+
+
+@pytest.mark.parametrize("n", [2, 4, 6])
+def test_path_graph_is_1_robust(n):
+    adj = np.zeros((n, n), bool)
+    for i in range(n - 1):
+        adj[i, i + 1] = adj[i + 1, i] = True
+    assert r_robustness(adj) == 1
+
+
+def test_disconnected_graph_is_0_robust_and_ring_is_1_robust():
+    adj = np.zeros((4, 4), bool)
+    adj[0, 1] = adj[1, 0] = adj[2, 3] = adj[3, 2] = True
+    assert r_robustness(adj) == 0
+    ring = np.zeros((5, 5), bool)
+    for i in range(5):
+        ring[i, (i + 1) % 5] = ring[(i + 1) % 5, i] = True
+    # S1 = {0, 1}, S2 = {2, 3, 4}: every node has at most one neighbour outside its set
+    assert r_robustness(ring) == 1
