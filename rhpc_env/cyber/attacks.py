@@ -1,0 +1,335 @@
+"""Scripted false-data-injection (FDI) attacks: the injection phi of eq. (fdi_model).
+
+On a compromised link j -> i the receiver gets x~_ij(k) = x_j(k - tau_ij) + beta_ij(k) phi_ij(k),
+with beta_ij = 1 from ``fdi.start_s`` on. This module produces phi (B, N, N, 2), indexed
+[b, receiver i, sender j, dim] (dim 0 = P, dim 1 = Q), for a batch of B microgrids in lockstep;
+the channel adds it to the delivered packets. phi is exactly 0 on links that are not compromised,
+in dimensions the attack leaves alone (``dims``) and before ``start_s``.
+
+Values are standardized increments: dimensionless, a fraction of the sending DG's base power.
+With t0 = ``start_s``, te = t - t0 and n = the number of steps since the first attacked step
+(0 at that step), the kinds are (s = +-1 a per-link sign, 1 unless ``random_sign``):
+
+* ``bias``: phi = s a.
+* ``ramp``: phi = s a te (a per second), optionally clipped at +-``max_abs``.
+* ``sinusoid``: phi = a sin(2 pi f te + theta) (theta per link when ``random_phase``, else 0).
+* ``exponential``: phi = s a e^(b te), the paper's unbounded FDI, capped at ``EXP_CAP`` = 1e12
+  (and at ``max_abs`` if set) so that it stays finite.
+* ``replay``: during the first ``record_s`` seconds from t0 the attacker records the true packet
+  values and passes them unchanged (phi = 0); then it replays the recording in a loop,
+  phi = recorded - true, so the receiver sees stale data.
+* ``covert``: a slow drift in the detectors' blind spot, phi(k) = phi(k-1) + s rate, i.e.
+  phi = s rate (n + 1), optionally capped at +-``max_abs``. The detectors test the residual
+  between the received value and a one-step predictor estimate, normalised by ``residual_std``;
+  an injection adds at most its per-step increment to that residual, so the increment is sized
+  to a fraction ``margin`` < 1 of what the detectors tolerate per step: its normalised norm
+  ||rate / residual_std||_2 equals margin * min(cusum_drift, sqrt(chi2_threshold)). Without
+  noise neither the CUSUM statistic (which only grows when ||r / std|| > cusum_drift) nor the
+  chi-square test ever moves; with noise it adds at most that much per step. Stealth is measured
+  against :mod:`rhpc_env.cyber.detectors`, not assumed. See :func:`covert_rate`.
+
+Randomness (per-link signs, phases) is drawn at :meth:`ScriptedAttack.reset` from one
+``np.random.Generator`` per batch member, in member order, so that a member's attack does not
+depend on the others. A generator is only drawn from when the config asks for randomness
+(``random_sign`` / ``random_phase``): pass a dedicated child generator if other components must
+not see their draws shift with the attack config.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from rhpc_env.config import (
+    ConfigError,
+    DetectorConfig,
+    ScenarioConfig,
+    build_dataclass,
+    config_dir,
+    read_yaml,
+    resolve_path,
+)
+
+EXP_CAP = 1e12  # magnitude cap of the exponential attack, so that phi stays finite
+_T_EPS = 1e-9  # tolerance on t >= start_s (t = k * dt is a float product)
+
+AttackKind = Literal["bias", "ramp", "sinusoid", "exponential", "replay", "covert"]
+
+# Parameters each kind reads (besides ``kind`` and ``dims``); a YAML file that sets another one is
+# rejected, so that a typo like ``freq_hz`` in a ramp file does not pass silently.
+KIND_PARAMS: dict[str, frozenset[str]] = {
+    "bias": frozenset({"a", "random_sign"}),
+    "ramp": frozenset({"a", "random_sign", "max_abs"}),
+    "sinusoid": frozenset({"a", "freq_hz", "random_phase"}),
+    "exponential": frozenset({"a", "b_per_s", "random_sign", "max_abs"}),
+    "replay": frozenset({"record_s"}),
+    "covert": frozenset({"margin", "random_sign", "max_abs"}),
+}
+
+
+@dataclass(frozen=True)
+class AttackConfig:
+    """One scripted attack. Units: x (dimensionless, a fraction of the DG's base power), s, Hz.
+
+    ``dims``: (P, Q) flags, 1.0 = attacked, 0.0 = left alone; at least one must be 1.
+    ``a``: bias value [x] (bias), slope [x/s] (ramp), amplitude [x] (sinusoid), initial value
+    [x] at t0 (exponential). ``b_per_s``: exponential growth rate [1/s]. ``freq_hz``: sinusoid
+    frequency [Hz]. ``record_s``: replay recording window [s]. ``margin``: covert increment as a
+    fraction (0, 1) of the detectors' per-step tolerance. ``max_abs``: optional magnitude cap [x]
+    (ramp, exponential, covert; null = none). ``random_sign``: a +-1 sign per link and dimension
+    drawn at reset. ``random_phase``: a sinusoid phase per link and dimension uniform in [0, 2 pi).
+    """
+
+    kind: AttackKind
+    dims: tuple[float, float] = (1.0, 1.0)
+    a: float = 0.05
+    b_per_s: float = 2.0
+    freq_hz: float = 0.5
+    record_s: float = 1.0
+    margin: float = 0.5
+    max_abs: float | None = None
+    random_sign: bool = False
+    random_phase: bool = False
+
+    @property
+    def needs_rng(self) -> bool:
+        """Whether :meth:`ScriptedAttack.reset` draws from the per-member generators."""
+        return (self.random_sign and "random_sign" in KIND_PARAMS[self.kind]) or (
+            self.random_phase and "random_phase" in KIND_PARAMS[self.kind]
+        )
+
+
+def _check(ok: bool, path: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{path}: {message}")
+
+
+def validate_attack(cfg: AttackConfig) -> None:
+    """Check the ranges of an :class:`AttackConfig`; raise :class:`ConfigError` naming the field."""
+    _check(cfg.kind in KIND_PARAMS, "kind",
+           f"got {cfg.kind!r}, allowed values are {sorted(KIND_PARAMS)}")
+    for m, d in enumerate(cfg.dims):
+        _check(d in (0.0, 1.0), f"dims[{m}]", f"must be 0 or 1 (dim {m} attacked or not), got {d}")
+    _check(any(d == 1.0 for d in cfg.dims), "dims", "at least one of P, Q must be attacked")
+    _check(math.isfinite(cfg.a), "a", f"must be finite, got {cfg.a}")
+    if cfg.kind == "exponential":
+        _check(cfg.a != 0.0, "a", "the exponential attack needs a != 0 (it is the initial value)")
+    _check(math.isfinite(cfg.b_per_s) and cfg.b_per_s >= 0, "b_per_s",
+           f"must be a finite number >= 0, got {cfg.b_per_s}")
+    _check(math.isfinite(cfg.freq_hz) and cfg.freq_hz > 0, "freq_hz",
+           f"must be a finite number > 0, got {cfg.freq_hz}")
+    _check(math.isfinite(cfg.record_s) and cfg.record_s > 0, "record_s",
+           f"must be a finite number > 0, got {cfg.record_s}")
+    _check(0 < cfg.margin < 1, "margin", f"allowed range is (0, 1), got {cfg.margin}")
+    if cfg.max_abs is not None:
+        _check(math.isfinite(cfg.max_abs) and cfg.max_abs > 0, "max_abs",
+               f"must be a finite number > 0 (or null), got {cfg.max_abs}")
+
+
+def attack_from_dict(data: Any, source: str = "attack") -> AttackConfig:
+    """Build and validate an :class:`AttackConfig` from plain data (as parsed from YAML).
+
+    Errors read ``<source>: <field>: <message>``.
+    """
+    try:
+        if not isinstance(data, dict):
+            raise ConfigError(f"expected a mapping, got {type(data).__name__}")
+        cfg = build_dataclass(AttackConfig, data, "")
+        allowed = KIND_PARAMS[cfg.kind] | {"kind", "dims"}
+        extra = sorted(set(data) - allowed)
+        _check(not extra, extra[0] if extra else "",
+               f"not a parameter of kind {cfg.kind!r}; its parameters are {sorted(allowed)}")
+        validate_attack(cfg)
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from err
+    return cfg
+
+
+def load_attack(name_or_path: str | Path) -> AttackConfig:
+    """Load a packaged attack (``"ramp"``, see :func:`list_attacks`) or a YAML file path."""
+    path = resolve_path(name_or_path, subdir="attacks")
+    return attack_from_dict(read_yaml(path), source=str(path))
+
+
+def list_attacks() -> list[str]:
+    """Names of the packaged attacks in ``configs/attacks/``, sorted."""
+    return sorted(p.stem for p in (config_dir() / "attacks").glob("*.yaml"))
+
+
+def covert_rate(cfg: AttackConfig, detector: DetectorConfig) -> np.ndarray:
+    """(2,) per-step increment [x] of the covert attack in (P, Q), before the per-link sign.
+
+    rate_m = z * residual_std_m * dims_m / sqrt(sum(dims)) with z = margin *
+    min(cusum_drift, sqrt(chi2_threshold)), so that ||rate / residual_std||_2 = z: below the CUSUM
+    drift (the statistic never grows on it) and below the chi-square threshold. cusum_drift = 0
+    leaves no blind spot: the rate is 0.
+    """
+    dims = np.asarray(cfg.dims, dtype=float)
+    std = np.asarray(detector.residual_std, dtype=float)
+    z = cfg.margin * min(detector.cusum_drift, math.sqrt(detector.chi2_threshold))
+    return z * std * dims / math.sqrt(float(dims.sum()))
+
+
+@dataclass
+class AttackState:
+    """Per-episode state of a :class:`ScriptedAttack` (updated in place by ``inject``).
+
+    ``sign``/``phase``: (B, N, N, 2) per-link draws (1 / 0 when not random). ``k0``: the step of
+    the first attacked call (None before). ``buffer``: (B, L, N, N, 2) replay recording (None for
+    other kinds), ``L`` = record steps.
+    """
+
+    batch: int
+    n: int
+    sign: np.ndarray
+    phase: np.ndarray
+    k0: int | None = None
+    buffer: np.ndarray | None = None
+
+
+class ScriptedAttack:
+    """A scripted FDI attack over a batch: ``reset`` once per episode, ``inject`` once per step.
+
+    ``start_s``: when beta turns to 1 (the scenario's ``fdi.start_s``); ``dt_s``: the step (used
+    for the replay window); ``detector``: the detectors the covert attack hides from (required for
+    kind ``covert``). All batch members share k and t; ``inject`` must be called at every step
+    from k = 0 (or at least every step from the start on) with k increasing by 1.
+    """
+
+    def __init__(
+        self,
+        cfg: AttackConfig,
+        start_s: float,
+        dt_s: float,
+        detector: DetectorConfig | None = None,
+    ) -> None:
+        validate_attack(cfg)
+        if not (math.isfinite(start_s) and start_s >= 0):
+            raise ValueError(f"start_s must be a finite number >= 0, got {start_s}")
+        if not (math.isfinite(dt_s) and dt_s > 0):
+            raise ValueError(f"dt_s must be a finite number > 0, got {dt_s}")
+        if cfg.kind == "covert" and detector is None:
+            raise ValueError("the covert attack needs the DetectorConfig it hides from")
+        self.cfg = cfg
+        self.start_s = float(start_s)
+        self.dt_s = float(dt_s)
+        self.detector = detector
+        self.dims_mask = np.asarray(cfg.dims, dtype=float) > 0  # (2,)
+        self.record_steps = max(1, round(cfg.record_s / dt_s))
+        self.rate = covert_rate(cfg, detector) if cfg.kind == "covert" else np.zeros(2)
+
+    def reset(
+        self, batch: int, n: int, rngs: Sequence[np.random.Generator] | None = None
+    ) -> AttackState:
+        """Fresh state for B = ``batch`` microgrids of ``n`` DGs; ``rngs``: one generator each.
+
+        Draws, per member in order, only what the config needs: signs (integers in {0, 1}
+        -> -1/+1, shape (N, N, 2)) when ``random_sign``, then phases (uniform [0, 2 pi),
+        (N, N, 2)) when ``random_phase``.
+        """
+        shape = (batch, n, n, 2)
+        sign = np.ones(shape)
+        phase = np.zeros(shape)
+        if self.cfg.needs_rng:
+            if rngs is None or len(rngs) != batch:
+                got = "None" if rngs is None else f"{len(rngs)}"
+                raise ValueError(f"need one generator per batch member ({batch}), got {got}")
+            use_sign = self.cfg.random_sign and "random_sign" in KIND_PARAMS[self.cfg.kind]
+            use_phase = self.cfg.random_phase and "random_phase" in KIND_PARAMS[self.cfg.kind]
+            for b, rng in enumerate(rngs):
+                if use_sign:
+                    sign[b] = 2.0 * rng.integers(0, 2, size=(n, n, 2)) - 1.0
+                if use_phase:
+                    phase[b] = rng.uniform(0.0, 2.0 * math.pi, size=(n, n, 2))
+        buffer = None
+        if self.cfg.kind == "replay":
+            buffer = np.zeros((batch, self.record_steps, n, n, 2))
+        return AttackState(batch=batch, n=n, sign=sign, phase=phase, buffer=buffer)
+
+    def active(self, t: float) -> bool:
+        """Whether beta = 1 at time t (t >= start_s, up to float rounding)."""
+        return t + _T_EPS >= self.start_s
+
+    def inject(
+        self,
+        state: AttackState,
+        k: int,
+        t: float,
+        x_true_sent: np.ndarray,
+        compromised: np.ndarray,
+    ) -> tuple[AttackState, np.ndarray]:
+        """The injection phi (B, N, N, 2) at step k, time t.
+
+        ``x_true_sent`` (B, N, N, 2): the true values x_j(k - tau_ij) in the packets delivered to
+        i (only ``replay`` reads them; non-finite values are the caller's). ``compromised``
+        (B, N, N) bool: the attacked links. Returns the (in-place updated) state and phi.
+        """
+        shape = (state.batch, state.n, state.n, 2)
+        x = np.asarray(x_true_sent, dtype=float)
+        comp = np.asarray(compromised, dtype=bool)
+        if x.shape != shape or comp.shape != shape[:3]:
+            raise ValueError(
+                f"expected x_true_sent {shape} and compromised {shape[:3]}, "
+                f"got {x.shape} and {comp.shape}"
+            )
+        if not self.active(t):
+            return state, np.zeros(shape)
+        if state.k0 is None:
+            state.k0 = int(k)
+        n_since = int(k) - state.k0
+        te = max(0.0, float(t) - self.start_s)
+        cfg = self.cfg
+        kind = cfg.kind
+        if kind == "bias":
+            val = cfg.a * state.sign
+        elif kind == "ramp":
+            val = (cfg.a * te) * state.sign
+        elif kind == "sinusoid":
+            val = cfg.a * np.sin(2.0 * math.pi * cfg.freq_hz * te + state.phase)
+        elif kind == "exponential":
+            # |a| e^(b te) <= EXP_CAP  <=>  b te <= ln(EXP_CAP / |a|): clip the exponent first so
+            # that np.exp never overflows.
+            expo = min(cfg.b_per_s * te, math.log(EXP_CAP / abs(cfg.a)))
+            val = (cfg.a * math.exp(expo)) * state.sign
+        elif kind == "covert":
+            val = self.rate * (n_since + 1) * state.sign
+        else:  # replay
+            assert state.buffer is not None
+            if n_since < self.record_steps:
+                state.buffer[:, n_since] = x
+                val = np.zeros(shape)
+            else:
+                idx = (n_since - self.record_steps) % self.record_steps
+                val = state.buffer[:, idx] - x
+        if cfg.max_abs is not None and "max_abs" in KIND_PARAMS[kind]:
+            val = np.clip(val, -cfg.max_abs, cfg.max_abs)
+        mask = comp[..., None] & self.dims_mask
+        phi = np.where(mask, val, 0.0)
+        return state, phi
+
+
+def attack_from_scenario(cfg: ScenarioConfig) -> ScriptedAttack | None:
+    """The scenario's scripted attack (``fdi.attack`` from ``fdi.start_s``), or None if none."""
+    if cfg.fdi.attack is None:
+        return None
+    return ScriptedAttack(load_attack(cfg.fdi.attack), cfg.fdi.start_s, cfg.dt_s, cfg.detectors)
+
+
+__all__ = [
+    "EXP_CAP",
+    "KIND_PARAMS",
+    "AttackConfig",
+    "AttackState",
+    "ScriptedAttack",
+    "attack_from_dict",
+    "attack_from_scenario",
+    "covert_rate",
+    "list_attacks",
+    "load_attack",
+    "validate_attack",
+]
