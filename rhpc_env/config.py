@@ -145,7 +145,7 @@ class AttentionConfig:
     enabled: bool = True
     window: int = 10
     gamma: float = 0.1
-    sigma: tuple[float, float, float] = (20.0, 20.0, 20.0)
+    sigma: tuple[float, float, float] = (2.0, 2.0, 2.0)
     renormalise: bool = True
 
 
@@ -200,7 +200,7 @@ class DetectorConfig:
 
     residual_std: tuple[float, float] = (0.01, 0.01)
     chi2_threshold: float = 13.8
-    cusum_drift: float = 1.0
+    cusum_drift: float = 1.5
     cusum_threshold: float = 20.0
     attention_threshold: float = 0.02
     attention_steps: int = 20

@@ -232,3 +232,20 @@ def test_unknown_name_and_non_mapping():
         load_attack("nope")
     with pytest.raises(ConfigError, match="mapping"):
         attack_from_dict([1, 2])
+
+
+def test_members_on_their_own_clocks():
+    """A member reset later (smaller k) sees the same injection sequence, shifted in time."""
+    cfg = attack_from_dict({"kind": "replay", "record_s": 0.05})
+    attack = ScriptedAttack(cfg, start_s=0.02, dt_s=DT)
+    comp = np.ones((2, N, N), dtype=bool)
+    state = attack.reset(2, N)
+    phis = []
+    for k in range(12):
+        ks = np.array([k, max(k - 3, 0)])
+        x = np.broadcast_to((ks * 1.0)[:, None, None, None], (2, N, N, 2)).copy()
+        state, phi = attack.inject(state, ks, ks * DT, x, comp)
+        phis.append(phi[:, 0, 1, 0].copy())
+    phis = np.array(phis)
+    np.testing.assert_allclose(phis[3:, 1], phis[:-3, 0])
+    assert np.any(phis[:, 0] != 0)

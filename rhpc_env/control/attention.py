@@ -94,13 +94,19 @@ def neighbour_values(x: np.ndarray, adj: np.ndarray) -> np.ndarray:
 
 
 def init_attention(
-    x0: np.ndarray, adj: np.ndarray, cfg: AttentionConfig, include_initial: bool = True
+    x0: np.ndarray,
+    adj: np.ndarray,
+    cfg: AttentionConfig,
+    include_initial: bool = True,
+    fill: bool = False,
 ) -> AttentionState:
     """Attention memory at k = 0 from the initial increments x0 (B, N, 2), received = true values.
 
     With ``include_initial`` x0 is the first past sample of the moving average (the first
     :func:`update` is step k = 1); without, the buffers start empty and the first update's moving
-    average is its current value. The EMA starts at x0 either way; link scores start at 0.
+    average is its current value. With ``fill`` every one of the W past samples is x0 (the streams
+    are taken to have rested at x0 before the episode): rows of such states can be reset one by
+    one (:func:`reset_rows`), as a vector env needs. The EMA starts at x0; link scores at 0.
     """
     own = sanitize(x0)
     if own.ndim != 3 or own.shape[2] != 2:
@@ -112,12 +118,37 @@ def init_attention(
     recv_hist = np.zeros((w, b, n, n, 2))
     own_hist = np.zeros((w, b, n, 2))
     count = 0
-    if include_initial:
+    if fill:
+        recv_hist[:] = recv0
+        own_hist[:] = own
+        count = w
+    elif include_initial:
         recv_hist[0] = recv0
         own_hist[0] = own
         count = 1
     scores = np.where(adj[None], 0.0, -np.inf) * np.ones((b, 1, 1))
     return AttentionState(recv_hist, own_hist, count, count % w, recv0, own.copy(), scores)
+
+
+def reset_rows(state: AttentionState, mask: np.ndarray, fresh: AttentionState) -> AttentionState:
+    """``state`` with the batch rows where ``mask`` (B,) taken from ``fresh`` (both built with
+    ``fill=True``, so their ring buffers are full and share count and position)."""
+    if state.count != state.window or fresh.count != fresh.window:
+        raise ValueError("reset_rows needs states built with fill=True")
+    m = np.asarray(mask, dtype=bool)
+    recv_hist = state.recv_hist.copy()
+    own_hist = state.own_hist.copy()
+    recv_hist[:, m] = fresh.recv_hist[:, m]
+    own_hist[:, m] = fresh.own_hist[:, m]
+
+    def rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        return np.where(m.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)
+
+    return replace(
+        state, recv_hist=recv_hist, own_hist=own_hist,
+        recv_ema=rows(state.recv_ema, fresh.recv_ema), own_ema=rows(state.own_ema, fresh.own_ema),
+        scores=rows(state.scores, fresh.scores),
+    )
 
 
 def broadcast_sigma(sigma: np.ndarray | tuple[float, ...], b: int, n: int) -> np.ndarray:

@@ -179,8 +179,7 @@ def covert_rate(cfg: AttackConfig, detector: DetectorConfig) -> np.ndarray:
 class AttackState:
     """Per-episode state of a :class:`ScriptedAttack` (updated in place by ``inject``).
 
-    ``sign``/``phase``: (B, N, N, 2) per-link draws (1 / 0 when not random). ``k0``: the step of
-    the first attacked call (None before). ``buffer``: (B, L, N, N, 2) replay recording (None for
+    ``sign``/``phase``: (B, N, N, 2) per-link draws (1 / 0 when not random). ``buffer``: (B, L, N, N, 2) replay recording (None for
     other kinds), ``L`` = record steps.
     """
 
@@ -188,7 +187,6 @@ class AttackState:
     n: int
     sign: np.ndarray
     phase: np.ndarray
-    k0: int | None = None
     buffer: np.ndarray | None = None
 
 
@@ -197,8 +195,8 @@ class ScriptedAttack:
 
     ``start_s``: when beta turns to 1 (the scenario's ``fdi.start_s``); ``dt_s``: the step (used
     for the replay window); ``detector``: the detectors the covert attack hides from (required for
-    kind ``covert``). All batch members share k and t; ``inject`` must be called at every step
-    from k = 0 (or at least every step from the start on) with k increasing by 1.
+    kind ``covert``). ``inject`` is called at every step; each member's clock is its own k and t,
+    its attack counting from the first step with t >= start_s (the replay records from there).
     """
 
     def __init__(
@@ -251,23 +249,25 @@ class ScriptedAttack:
             buffer = np.zeros((batch, self.record_steps, n, n, 2))
         return AttackState(batch=batch, n=n, sign=sign, phase=phase, buffer=buffer)
 
-    def active(self, t: float) -> bool:
-        """Whether beta = 1 at time t (t >= start_s, up to float rounding)."""
-        return t + _T_EPS >= self.start_s
+    def active(self, t: float | np.ndarray) -> bool | np.ndarray:
+        """Whether beta = 1 at time t (t >= start_s, up to float rounding); elementwise."""
+        return np.asarray(t) + _T_EPS >= self.start_s
 
     def inject(
         self,
         state: AttackState,
-        k: int,
-        t: float,
+        k: int | np.ndarray,
+        t: float | np.ndarray,
         x_true_sent: np.ndarray,
         compromised: np.ndarray,
     ) -> tuple[AttackState, np.ndarray]:
-        """The injection phi (B, N, N, 2) at step k, time t.
+        """The injection phi (B, N, N, 2) at step k, time t (scalars, or (B,) per member).
 
         ``x_true_sent`` (B, N, N, 2): the true values x_j(k - tau_ij) in the packets delivered to
         i (only ``replay`` reads them; non-finite values are the caller's). ``compromised``
-        (B, N, N) bool: the attacked links. Returns the (in-place updated) state and phi.
+        (B, N, N) bool: the attacked links. Members may be at different steps (a vector env
+        resets them one by one): each member's attack runs on its own clock, its first attacked
+        step being the first k with t >= start_s. Returns the (in-place updated) state and phi.
         """
         shape = (state.batch, state.n, state.n, 2)
         x = np.asarray(x_true_sent, dtype=float)
@@ -277,12 +277,14 @@ class ScriptedAttack:
                 f"expected x_true_sent {shape} and compromised {shape[:3]}, "
                 f"got {x.shape} and {comp.shape}"
             )
-        if not self.active(t):
+        k = np.broadcast_to(np.asarray(k, dtype=np.int64), (state.batch,))
+        t = np.broadcast_to(np.asarray(t, dtype=float), (state.batch,))
+        on = self.active(t)
+        if not on.any():
             return state, np.zeros(shape)
-        if state.k0 is None:
-            state.k0 = int(k)
-        n_since = int(k) - state.k0
-        te = max(0.0, float(t) - self.start_s)
+        k_start = math.ceil((self.start_s - _T_EPS) / self.dt_s - 1e-9)
+        n_since = np.maximum(k - k_start, 0)
+        te = np.maximum(0.0, t - self.start_s)[:, None, None, None]
         cfg = self.cfg
         kind = cfg.kind
         if kind == "bias":
@@ -294,21 +296,21 @@ class ScriptedAttack:
         elif kind == "exponential":
             # |a| e^(b te) <= EXP_CAP  <=>  b te <= ln(EXP_CAP / |a|): clip the exponent first so
             # that np.exp never overflows.
-            expo = min(cfg.b_per_s * te, math.log(EXP_CAP / abs(cfg.a)))
-            val = (cfg.a * math.exp(expo)) * state.sign
+            expo = np.minimum(cfg.b_per_s * te, math.log(EXP_CAP / abs(cfg.a)))
+            val = (cfg.a * np.exp(expo)) * state.sign
         elif kind == "covert":
-            val = self.rate * (n_since + 1) * state.sign
-        else:  # replay
+            val = self.rate * (n_since + 1)[:, None, None, None] * state.sign
+        else:  # replay: record the first record_steps attacked steps, then loop them
             assert state.buffer is not None
-            if n_since < self.record_steps:
-                state.buffer[:, n_since] = x
-                val = np.zeros(shape)
-            else:
-                idx = (n_since - self.record_steps) % self.record_steps
-                val = state.buffer[:, idx] - x
+            rows = np.arange(state.batch)
+            recording = on & (n_since < self.record_steps)
+            slot = np.where(recording, n_since, (n_since - self.record_steps) % self.record_steps)
+            state.buffer[rows[recording], slot[recording]] = x[recording]
+            replayed = state.buffer[rows, slot] - x
+            val = np.where(recording[:, None, None, None], 0.0, replayed)
         if cfg.max_abs is not None and "max_abs" in KIND_PARAMS[kind]:
             val = np.clip(val, -cfg.max_abs, cfg.max_abs)
-        mask = comp[..., None] & self.dims_mask
+        mask = comp[..., None] & self.dims_mask & on[:, None, None, None]
         phi = np.where(mask, val, 0.0)
         return state, phi
 
