@@ -1,9 +1,13 @@
 """Benchmarks measured side by side in one run: ``python -m rhpc_env.bench powerflow [--json]``.
 
-``powerflow``: the same random operating points (loads at 50-150 % per bus, DG setpoints within
-limits) solved by ``pandapower.runpp`` (the reference, default install without numba), by our
-Z-bus solver one at a time (B = 1, flat start, as a fresh point needs) and in batches of 256, and
-by lightsim2grid's ``LSGrid`` (grid-connected only: it has no Q sharing for the islanded GFMs).
+``powerflow``: two sets of 1,000 operating points per mode, each solved by ``pandapower.runpp``
+(the reference, with numba as installed beside it) and by our Z-bus solver:
+
+* ``random``: independent points (loads at 50-150 % per bus, DG setpoints within limits), every
+  solver from a flat start: B = 1 one at a time, and in batches of 256; lightsim2grid's
+  ``LSGrid`` too (grid-connected only: it has no Q sharing for the islanded GFMs);
+* ``trajectory``: consecutive points of an episode-like random walk, every solver warm-started
+  from its previous solution (runpp with ``init="results"``), as the env steps it (B = 1).
 Prints a table, or with ``--json`` one JSON object with ``speedup_b1``, ``speedup_b256`` (each
 the worse of the two modes), ``max_dv_pu`` and ``max_dp_mw`` (accuracy against runpp over all
 points, both modes) and the per-mode figures under ``modes``. BLAS runs on one thread.
@@ -21,13 +25,20 @@ from threadpoolctl import threadpool_limits
 
 from rhpc_env.config import ScenarioConfig, load_config
 from rhpc_env.grid.network import make_net
-from rhpc_env.grid.powerflow import build_feeder, solve
-from rhpc_env.grid.reference import random_operating_points, runpp_reference, write_injections
+from rhpc_env.grid.powerflow import PowerFlowResult, build_feeder, solve
+from rhpc_env.grid.reference import (
+    random_operating_points,
+    runpp_reference,
+    trajectory_operating_points,
+    write_injections,
+)
 
 BATCH = 256
 
 
-def _time_runpp(cfg: ScenarioConfig, points, ours) -> tuple[np.ndarray, float, float]:
+def _time_runpp(
+    cfg: ScenarioConfig, points, ours, warm: bool = False
+) -> tuple[np.ndarray, float, float]:
     """Per-point runpp seconds, and the worst |V| and slack-P errors of ``ours`` against it."""
     pl, ql, ps, qs = points
     net = make_net(cfg)
@@ -37,7 +48,7 @@ def _time_runpp(cfg: ScenarioConfig, points, ours) -> tuple[np.ndarray, float, f
     for row in range(len(pl)):
         write_injections(net, cfg, pl, ql, ps, qs, ours, row)
         start = time.perf_counter()
-        answer = runpp_reference(net, cfg, (ps[row, ref], qs[row, ref]))
+        answer = runpp_reference(net, cfg, (ps[row, ref], qs[row, ref]), warm=warm and row > 0)
         seconds[row] = time.perf_counter() - start
         slack = ours.p_dg_mw[row, ref] if cfg.islanded else ours.p_pcc_mw[row]
         dv = max(dv, float(np.abs(answer.vm_pu - ours.vm_pu[row]).max()))
@@ -45,15 +56,24 @@ def _time_runpp(cfg: ScenarioConfig, points, ours) -> tuple[np.ndarray, float, f
     return seconds, dv, dp
 
 
-def _time_single(feeder, points) -> np.ndarray:
+def _time_single(feeder, points, warm: bool = False) -> tuple[np.ndarray, PowerFlowResult]:
+    """Per-point seconds of B = 1 solves (warm: from the previous solution) and the results."""
     pl, ql, ps, qs = points
     seconds = np.empty(len(pl))
+    results = []
+    v = None
     for row in range(len(pl)):
         args = (pl[row:row + 1], ql[row:row + 1], ps[row:row + 1], qs[row:row + 1])
         start = time.perf_counter()
-        solve(feeder, *args)
+        r = solve(feeder, *args, v_start=v)
         seconds[row] = time.perf_counter() - start
-    return seconds
+        v = r.v_complex if warm else None
+        results.append(r)
+    stacked = PowerFlowResult(**{
+        f: (np.concatenate([getattr(r, f) for r in results]) if f != "iterations"
+            else max(r.iterations for r in results))
+        for f in PowerFlowResult.__dataclass_fields__})
+    return seconds, stacked
 
 
 def _time_batched(feeder, points, repeats: int = 5) -> float:
@@ -102,35 +122,46 @@ def _time_lightsim(cfg: ScenarioConfig, points) -> float | None:
 
 
 def bench_powerflow(n_points: int = 1000, seed: int = 0) -> dict:
-    """Time runpp, our solver at B = 1 and B = 256 (and lightsim2grid) on the same points."""
+    """Time runpp and our solver (B = 1, B = 256, lightsim2grid) on the same points, per mode."""
     rows = {}
     for mode in ("grid_connected", "islanded"):
         cfg = load_config(mode)
         feeder = build_feeder(cfg)
-        rng = np.random.default_rng(seed)
-        points = random_operating_points(
-            cfg, feeder.base_p_load_mw, feeder.base_q_load_mvar, n_points, rng
-        )
-        ours = solve(feeder, *points)
+        base = (feeder.base_p_load_mw, feeder.base_q_load_mvar)
+        points = random_operating_points(cfg, *base, n_points, np.random.default_rng(seed))
+        ours_s, ours = _time_single(feeder, points)
         if not ours.converged.all():
             raise RuntimeError(f"{mode}: the fast solver did not converge on every point")
         runpp_s, dv, dp = _time_runpp(cfg, points, ours)
+        walk = trajectory_operating_points(cfg, *base, n_points, np.random.default_rng(seed))
+        warm_s, warm = _time_single(feeder, walk, warm=True)
+        runpp_warm_s, dv_w, dp_w = _time_runpp(cfg, walk, warm, warm=True)
         rows[mode] = {
             "runpp_s": float(np.median(runpp_s)),
-            "ours_b1_s": float(np.median(_time_single(feeder, points))),
+            "ours_b1_s": float(np.median(ours_s)),
             "ours_b256_s": _time_batched(feeder, points),
             "lightsim_b1_s": _time_lightsim(cfg, points),
-            "max_dv_pu": dv,
-            "max_dp_mw": dp,
+            "runpp_warm_s": float(np.median(runpp_warm_s)),
+            "ours_b1_warm_s": float(np.median(warm_s)),
+            "max_dv_pu": max(dv, dv_w),
+            "max_dp_mw": max(dp, dp_w),
         }
     return rows
 
 
 def powerflow_summary(rows: dict) -> dict:
-    """The headline figures: worst mode's speedups, worst accuracy over both modes."""
+    """The headline figures: the worse mode's speedups, the worst accuracy over both modes.
+
+    ``speedup_b1`` is the warm-started trajectory (how the env calls the solver, one step after
+    the other); ``speedup_b1_cold`` the independent random points from a flat start.
+    """
+    def worst(num: str, den: str) -> float:
+        return min(r[num] / r[den] for r in rows.values())
+
     return {
-        "speedup_b1": min(r["runpp_s"] / r["ours_b1_s"] for r in rows.values()),
-        "speedup_b256": min(r["runpp_s"] / r["ours_b256_s"] for r in rows.values()),
+        "speedup_b1": worst("runpp_warm_s", "ours_b1_warm_s"),
+        "speedup_b1_cold": worst("runpp_s", "ours_b1_s"),
+        "speedup_b256": worst("runpp_s", "ours_b256_s"),
         "max_dv_pu": max(r["max_dv_pu"] for r in rows.values()),
         "max_dp_mw": max(r["max_dp_mw"] for r in rows.values()),
         "modes": rows,
@@ -138,16 +169,22 @@ def powerflow_summary(rows: dict) -> dict:
 
 
 def _print_powerflow(summary: dict, n_points: int) -> None:
-    print(f"Power flow on case33bw, {n_points} random operating points per mode")
-    print(f"{'mode':<15}{'runpp':>11}{'ours B=1':>11}{'ours B=256':>13}{'lightsim2grid':>15}"
-          f"{'x B=1':>8}{'x B=256':>9}{'max dV pu':>11}{'max dP MW':>11}")
+    print(f"Power flow on case33bw, {n_points} operating points per set and mode; medians")
+    print(f"{'mode':<15}{'set':<12}{'runpp':>11}{'ours B=1':>11}{'ours B=256':>13}"
+          f"{'lightsim2grid':>15}{'x B=1':>8}{'x B=256':>9}")
     for mode, r in summary["modes"].items():
         ls = "n/a" if r["lightsim_b1_s"] is None else f"{r['lightsim_b1_s'] * 1e6:.1f} us"
-        print(f"{mode:<15}{r['runpp_s'] * 1e3:>8.2f} ms{r['ours_b1_s'] * 1e6:>8.1f} us"
+        print(f"{mode:<15}{'random':<12}{r['runpp_s'] * 1e3:>8.2f} ms"
+              f"{r['ours_b1_s'] * 1e6:>8.1f} us"
               f"{r['ours_b256_s'] * 1e6:>10.2f} us{ls:>15}"
-              f"{r['runpp_s'] / r['ours_b1_s']:>8.0f}{r['runpp_s'] / r['ours_b256_s']:>9.0f}"
-              f"{r['max_dv_pu']:>11.1e}{r['max_dp_mw']:>11.1e}")
-    print(f"speedup_b1 = {summary['speedup_b1']:.0f} (target >= 300), "
+              f"{r['runpp_s'] / r['ours_b1_s']:>8.0f}{r['runpp_s'] / r['ours_b256_s']:>9.0f}")
+        print(f"{mode:<15}{'trajectory':<12}{r['runpp_warm_s'] * 1e3:>8.2f} ms"
+              f"{r['ours_b1_warm_s'] * 1e6:>8.1f} us{'-':>13}{'-':>15}"
+              f"{r['runpp_warm_s'] / r['ours_b1_warm_s']:>8.0f}{'-':>9}")
+    print(f"max |V| error {summary['max_dv_pu']:.1e} pu, max slack P error "
+          f"{summary['max_dp_mw']:.1e} MW (both sets, both modes)")
+    print(f"speedup_b1 = {summary['speedup_b1']:.0f} (warm trajectory; target >= 300), "
+          f"speedup_b1_cold = {summary['speedup_b1_cold']:.0f}, "
           f"speedup_b256 = {summary['speedup_b256']:.0f} (target >= 1000)")
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rhpc_env.grid.powerflow import build_feeder, solve
+from rhpc_env.grid.powerflow import BLAS_BATCH, build_feeder, solve
 from rhpc_env.grid.reference import compare_with_pandapower, random_operating_points
 
 N_POINTS = 200
@@ -22,14 +22,15 @@ def test_agrees_with_pandapower_on_random_points(scenario):
     assert dp.max() <= 1e-6, f"max slack P error {dp.max():.3g} MW"
 
 
-def test_batch_rows_equal_single_solves(scenario):
+def test_blas_batch_rows_equal_compiled_single_solves(scenario):
     feeder = build_feeder(scenario)
     rng = np.random.default_rng(7)
+    n = 2 * BLAS_BATCH
     pl, ql, ps, qs = random_operating_points(
-        scenario, feeder.base_p_load_mw, feeder.base_q_load_mvar, 16, rng
+        scenario, feeder.base_p_load_mw, feeder.base_q_load_mvar, n, rng
     )
-    batch = solve(feeder, pl, ql, ps, qs)
-    for row in (0, 5, 15):
+    batch = solve(feeder, pl, ql, ps, qs)  # the BLAS path
+    for row in (0, 5, n - 1):  # the compiled path, one row at a time
         single = solve(feeder, pl[row:row + 1], ql[row:row + 1], ps[row:row + 1], qs[row:row + 1])
         np.testing.assert_allclose(single.vm_pu[0], batch.vm_pu[row], atol=1e-9)
         np.testing.assert_allclose(single.p_dg_mw[0], batch.p_dg_mw[row], atol=1e-8)

@@ -7,8 +7,9 @@ batch of B microgrids at once,
     V_L = Z_LL conj(S_L / V_L) + V_nl,      Z_LL = Y_LL^-1,  V_nl = -Z_LL Y_Ls V_s,
 
 the implicit Z-bus (Gauss) iteration with one slack bus s, warm-started from the previous step's
-voltages. It converges linearly (about 8 to 12 iterations to 1e-10 pu on this feeder from a flat
-start, 3 to 6 warm); each iteration is one batched complex matmul.
+voltages. It converges linearly (about 7 to 9 iterations to 1e-9 pu on this feeder from a flat
+start, fewer warm). Small batches run a compiled loop (numba), large ones one batched complex
+matmul (BLAS) per iteration; ``rhpc_env.bench powerflow`` measures both against pandapower.
 
 Who supplies the mismatch (``../shared/DESIGN.md`` section 2):
 
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import pandapower as pp
 
@@ -91,16 +93,16 @@ class PowerFlowResult:
     q_dg_mvar: np.ndarray
     p_pcc_mw: np.ndarray
     q_pcc_mvar: np.ndarray
-    p_load_mw: np.ndarray
-    q_load_mvar: np.ndarray
     p_loss_mw: np.ndarray
     q_loss_mvar: np.ndarray
     mismatch_p_mw: np.ndarray
     mismatch_q_mvar: np.ndarray
     freq_dev_hz: np.ndarray
+    v_complex: np.ndarray
+    p_load_mw: np.ndarray
+    q_load_mvar: np.ndarray
     converged: np.ndarray
     iterations: int
-    v_complex: np.ndarray
 
 
 def build_feeder(cfg: ScenarioConfig) -> FeederModel:
@@ -152,6 +154,9 @@ def flat_start(model: FeederModel, batch: int) -> np.ndarray:
     return np.full((batch, model.n_bus), model.v_slack, dtype=complex)
 
 
+BLAS_BATCH = 24  # from this batch size on, the numpy/BLAS iteration beats the compiled loop
+
+
 def solve(
     model: FeederModel,
     p_load_mw: np.ndarray,
@@ -165,29 +170,55 @@ def solve(
     ``p_set_mw``/``q_set_mvar`` are the DGs' commanded injections (GFL setpoints already clipped to
     their limits); in islanded mode the GFMs add their droop share of the mismatch on top.
     ``v_start`` (B, n_bus) complex warm-starts the iteration (default: flat start).
+
+    Two implementations of the same iteration: a compiled loop (numba) for small batches, where
+    numpy's per-call overhead dominates, and batched numpy/BLAS from ``BLAS_BATCH`` rows on.
+    The compiled loop iterates each row to its own convergence; the BLAS path iterates the batch
+    until its slowest row converges. Both stop at the same tolerance.
     """
     batch = p_load_mw.shape[0]
-    s_set = p_set_mw + 1j * q_set_mvar
-    s_load = p_load_mw + 1j * q_load_mvar
-    # Conjugate PQ injections in pu: the iteration reads conj(S / V) = conj(S) / conj(V).
-    cs_fixed = np.conj(s_set @ model.dg_to_pq - s_load @ model.load_to_pq)
-    cs = cs_fixed
+    warm = v_start is not None
+    v0 = v_start if warm else np.empty((0, model.n_bus), dtype=complex)
+    if batch < BLAS_BATCH:
+        out, mismatch, converged, iters = _zbus_loop(
+            p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, v0, warm, model.dg_to_pq,
+            model.pq_buses, model.slack_bus, max(model.reference, 0), model.ybus, model.sn_mva,
+            model.v_slack, model.z_ext, model.v_nl_ext, model.islanded, model.share_conj,
+            model.share_pq_total, model.tol_pu, model.max_iter)
+        iterations = int(iters.max())
+    else:
+        out, mismatch, converged, iterations = _zbus_blas(
+            model, p_set_mw + 1j * q_set_mvar, p_load_mw + 1j * q_load_mvar, v_start)
+    arrays = _result_arrays(
+        out, mismatch, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, model.pq_buses,
+        model.slack_bus, model.reference, model.v_slack, model.sn_mva, model.islanded,
+        model.share_p, model.share_q, model.inv_droop_sum_mw_per_hz)
+    return PowerFlowResult(*arrays, p_load_mw=p_load_mw, q_load_mvar=q_load_mvar,
+                           converged=converged, iterations=iterations)
+
+
+def _zbus_blas(
+    model: FeederModel, s_set: np.ndarray, s_load: np.ndarray, v_start: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """The fixed point over the whole batch with one BLAS matmul per iteration."""
     n_pq = len(model.pq_buses)
-    out = np.empty((batch, n_pq + 1), dtype=complex)  # PQ voltages, then V_s times slack current
+    out = np.empty((len(s_set), n_pq + 1), dtype=complex)  # PQ voltages, V_s x slack current
     if v_start is None:
         out[:, :n_pq] = model.v_slack
+        out[:, n_pq] = 0.0
     else:
         out[:, :n_pq] = v_start[:, model.pq_buses]
         out[:, n_pq] = v_start @ model.ybus[model.slack_bus] * model.v_slack
-    mismatch = np.zeros((batch, 2))  # (m_P, m_Q) in pu
-    if model.islanded:
-        # load + losses - setpoints = slack injection + (its bus's load - reference setpoint)
-        #                             + the droop shares injected at the PQ buses.
-        offset = (s_load[:, model.slack_bus] - s_set[:, model.reference]) / model.sn_mva
-        if v_start is not None:  # start from the mismatch at the warm-start voltages
-            mismatch = _islanded_mismatch(model, out, mismatch, offset) / (
-                1.0 - model.share_pq_total)
-            cs = cs_fixed + mismatch @ model.share_conj
+    # load + losses - setpoints = slack injection + (its bus's load - reference setpoint)
+    #                             + the droop shares injected at the PQ buses.
+    offset = (s_load[:, model.slack_bus] - s_set[:, max(model.reference, 0)]) / model.sn_mva
+    # Conjugate PQ injections in pu: the iteration reads conj(S / V) = conj(S) / conj(V).
+    cs_fixed = np.conj(s_set @ model.dg_to_pq - s_load @ model.load_to_pq)
+    cs = cs_fixed
+    mismatch = np.zeros((len(out), 2))  # (m_P, m_Q) in pu
+    if model.islanded and v_start is not None:  # start from the warm-start voltages' mismatch
+        mismatch = _islanded_mismatch(model, out, mismatch, offset) / (1.0 - model.share_pq_total)
+        cs = cs_fixed + mismatch @ model.share_conj
     tol = model.tol_pu
     iterations = 0
     prev = out
@@ -202,7 +233,7 @@ def solve(
             if np.abs(out - prev).max() < tol:
                 break
         converged = np.abs(out - prev).max(-1) < tol  # NaN rows compare False
-    return _result(model, out, s_load, s_set, mismatch * model.sn_mva, converged, iterations)
+    return out, mismatch, converged, iterations
 
 
 def _islanded_mismatch(
@@ -217,36 +248,130 @@ def _islanded_mismatch(
     return s_slack.view(np.float64).reshape(-1, 2) + mismatch * model.share_pq_total
 
 
-def _result(
-    model: FeederModel,
-    out: np.ndarray,
-    s_load: np.ndarray,
-    s_set: np.ndarray,
-    mismatch: np.ndarray,
-    converged: np.ndarray,
-    iterations: int,
-) -> PowerFlowResult:
-    batch = out.shape[0]
-    v = np.empty((batch, model.n_bus), dtype=complex)
-    v[:, model.pq_buses] = out[:, :-1]
-    v[:, model.slack_bus] = model.v_slack
-    # What the slack element supplies: its bus injection plus the load on its bus.
-    s_slack = np.conj(out[:, -1]) * model.sn_mva + s_load[:, model.slack_bus]
-    if model.islanded:
-        s_dg = s_set + mismatch[:, :1] * model.share_p + 1j * mismatch[:, 1:] * model.share_q
-        s_dg[:, model.reference] = s_slack  # the slack bus is the reference GFM's
-        s_pcc = np.zeros(batch, dtype=complex)
-        freq = -mismatch[:, 0] / model.inv_droop_sum_mw_per_hz
-    else:
-        s_dg = s_set
-        s_pcc = s_slack
-        freq = np.zeros(batch)
-    losses = s_dg.sum(-1) + s_pcc - s_load.sum(-1)
-    return PowerFlowResult(
-        vm_pu=np.abs(v), va_degree=np.angle(v, deg=True),
-        p_dg_mw=s_dg.real, q_dg_mvar=s_dg.imag, p_pcc_mw=s_pcc.real, q_pcc_mvar=s_pcc.imag,
-        p_load_mw=s_load.real, q_load_mvar=s_load.imag,
-        p_loss_mw=losses.real, q_loss_mvar=losses.imag,
-        mismatch_p_mw=mismatch[:, 0], mismatch_q_mvar=mismatch[:, 1], freq_dev_hz=freq,
-        converged=converged, iterations=iterations, v_complex=v,
-    )
+@numba.njit(cache=True)
+def _zbus_loop(p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack, ref, ybus,
+               base, v_slack, z_ext, v_nl_ext, islanded, share_conj, share_total, tol,
+               max_iter):  # pragma: no cover (compiled)
+    """The same fixed point, row by row, compiled: each row iterates to its own convergence."""
+    batch, n_dg = p_set.shape
+    n_pq = len(pq)
+    out = np.empty((batch, n_pq + 1), dtype=np.complex128)
+    mismatch = np.zeros((batch, 2))
+    converged = np.zeros(batch, dtype=np.bool_)
+    iterations = np.zeros(batch, dtype=np.int64)
+    cs_fixed = np.empty(n_pq, dtype=np.complex128)
+    cs = np.empty(n_pq, dtype=np.complex128)
+    cur = np.empty(n_pq, dtype=np.complex128)
+    new = np.empty(n_pq + 1, dtype=np.complex128)
+    for b in range(batch):
+        for k in range(n_pq):
+            s = -(p_load[b, pq[k]] + 1j * q_load[b, pq[k]]) / base
+            for g in range(n_dg):
+                s += (p_set[b, g] + 1j * q_set[b, g]) * dg_to_pq[g, k]
+            cs_fixed[k] = np.conj(s)
+        offset = (p_load[b, slack] + 1j * q_load[b, slack]
+                  - (p_set[b, ref] + 1j * q_set[b, ref])) / base
+        m_p = 0.0
+        m_q = 0.0
+        if warm:
+            i_slack = 0j
+            for j in range(ybus.shape[0]):
+                i_slack += ybus[slack, j] * v_start[b, j]
+            for k in range(n_pq):
+                out[b, k] = v_start[b, pq[k]]
+            out[b, n_pq] = i_slack * v_slack
+            if islanded:
+                s = np.conj(out[b, n_pq]) + offset
+                m_p = s.real / (1.0 - share_total[0])
+                m_q = s.imag / (1.0 - share_total[1])
+        else:
+            for k in range(n_pq):
+                out[b, k] = v_slack
+            out[b, n_pq] = 0.0
+        for k in range(n_pq):
+            cs[k] = cs_fixed[k] + m_p * share_conj[0, k] + m_q * share_conj[1, k]
+        for it in range(max_iter):
+            for k in range(n_pq):
+                cur[k] = cs[k] / np.conj(out[b, k])
+            for j in range(n_pq + 1):
+                new[j] = v_nl_ext[j]
+            for k in range(n_pq):
+                c = cur[k]
+                for j in range(n_pq + 1):
+                    new[j] += c * z_ext[k, j]
+            step = 0.0
+            for j in range(n_pq + 1):
+                d = abs(new[j] - out[b, j])
+                if not d <= step:  # also catches NaN
+                    step = d
+                out[b, j] = new[j]
+            if islanded:
+                s = np.conj(new[n_pq]) + offset
+                new_p = s.real + m_p * share_total[0]
+                new_q = s.imag + m_q * share_total[1]
+                step = max(step, abs(new_p - m_p), abs(new_q - m_q))
+                m_p, m_q = new_p, new_q
+                for k in range(n_pq):
+                    cs[k] = cs_fixed[k] + m_p * share_conj[0, k] + m_q * share_conj[1, k]
+            iterations[b] = it + 1
+            if step < tol:
+                converged[b] = True
+                break
+        mismatch[b, 0] = m_p
+        mismatch[b, 1] = m_q
+    return out, mismatch, converged, iterations
+
+
+@numba.njit(cache=True)
+def _result_arrays(out, mismatch, p_load, q_load, p_set, q_set, pq, slack, ref, v_slack, base,
+                   islanded, share_p, share_q, inv_droop_sum):  # pragma: no cover (compiled)
+    """The fields of a :class:`PowerFlowResult` from the solved ``out`` and mismatch (pu)."""
+    batch, n_bus = p_load.shape
+    n_dg = p_set.shape[1]
+    v = np.empty((batch, n_bus), dtype=np.complex128)
+    vm = np.empty((batch, n_bus))
+    va = np.empty((batch, n_bus))
+    p_dg = np.empty((batch, n_dg))
+    q_dg = np.empty((batch, n_dg))
+    p_pcc = np.zeros(batch)
+    q_pcc = np.zeros(batch)
+    p_loss = np.empty(batch)
+    q_loss = np.empty(batch)
+    m_p = mismatch[:, 0] * base
+    m_q = mismatch[:, 1] * base
+    freq = np.zeros(batch)
+    to_deg = 180.0 / np.pi
+    for b in range(batch):
+        for k in range(len(pq)):
+            v[b, pq[k]] = out[b, k]
+        v[b, slack] = v_slack
+        for j in range(n_bus):
+            vm[b, j] = abs(v[b, j])
+            va[b, j] = np.arctan2(v[b, j].imag, v[b, j].real) * to_deg
+        # What the slack element supplies: its bus injection plus the load on its bus.
+        s_slack = np.conj(out[b, len(pq)]) * base + (p_load[b, slack] + 1j * q_load[b, slack])
+        supplied_p = 0.0
+        supplied_q = 0.0
+        for g in range(n_dg):
+            p_dg[b, g] = p_set[b, g] + (m_p[b] * share_p[g] if islanded else 0.0)
+            q_dg[b, g] = q_set[b, g] + (m_q[b] * share_q[g] if islanded else 0.0)
+        if islanded:
+            p_dg[b, ref] = s_slack.real  # the slack bus is the reference GFM's
+            q_dg[b, ref] = s_slack.imag
+            freq[b] = -m_p[b] / inv_droop_sum
+        else:
+            p_pcc[b] = s_slack.real
+            q_pcc[b] = s_slack.imag
+            m_p[b] = 0.0
+            m_q[b] = 0.0
+        for g in range(n_dg):
+            supplied_p += p_dg[b, g]
+            supplied_q += q_dg[b, g]
+        load_p = 0.0
+        load_q = 0.0
+        for j in range(n_bus):
+            load_p += p_load[b, j]
+            load_q += q_load[b, j]
+        p_loss[b] = supplied_p + p_pcc[b] - load_p
+        q_loss[b] = supplied_q + q_pcc[b] - load_q
+    return vm, va, p_dg, q_dg, p_pcc, q_pcc, p_loss, q_loss, m_p, m_q, freq, v

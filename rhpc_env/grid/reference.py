@@ -52,14 +52,18 @@ def write_injections(
     net.sgen["q_mvar"] = q_dg
 
 
-def runpp_reference(net: pp.pandapowerNet, cfg: ScenarioConfig, p_set_ref: tuple[float, float]
-                    ) -> ReferenceAnswer:
+def runpp_reference(
+    net: pp.pandapowerNet, cfg: ScenarioConfig, p_set_ref: tuple[float, float],
+    warm: bool = False,
+) -> ReferenceAnswer:
     """Run ``pp.runpp`` on a net prepared by :func:`write_injections`.
 
     ``p_set_ref`` is the reference GFM's (P, Q) setpoint (islanded); the slack answer is then that
-    GFM's total output, comparable with ``PowerFlowResult.p_dg_mw[:, reference]``.
+    GFM's total output, comparable with ``PowerFlowResult.p_dg_mw[:, reference]``. ``warm``
+    starts from the net's previous results (``init="results"``) instead of a flat start.
     """
-    pp.runpp(net, numba=False, tolerance_mva=1e-11, max_iteration=30)
+    pp.runpp(net, tolerance_mva=1e-11, max_iteration=30,
+             init="results" if warm else "auto")
     p = float(net.res_ext_grid.p_mw.iloc[0])
     q = float(net.res_ext_grid.q_mvar.iloc[0])
     if cfg.islanded:
@@ -108,3 +112,22 @@ def random_operating_points(
         p_set[:, i] = rng.uniform(min(p_lo, p_hi), max(p_lo, p_hi), n)
         q_set[:, i] = rng.uniform(min(q_lo, q_hi), max(q_lo, q_hi), n)
     return p_load, q_load, p_set, q_set
+
+
+def trajectory_operating_points(
+    cfg: ScenarioConfig, base_p: np.ndarray, base_q: np.ndarray, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``n`` consecutive points of an episode-like trajectory, each a small step from the last.
+
+    Per-bus loads follow a bounded random walk around the forecast (steps of 0.5 %, within
+    50-150 %), DG setpoints a random walk of 0.5 % of their base within their limits: what the
+    env's warm-started solver sees step after step.
+    """
+    scale = np.clip(1.0 + np.cumsum(rng.normal(0.0, 0.005, (n, len(base_p))), axis=0), 0.5, 1.5)
+    base = np.array([[dg.p_mw, dg.q_mvar] for dg in cfg.dgs])
+    walk = 1.0 + np.cumsum(rng.normal(0.0, 0.005, (n, cfg.n_dg, 2)), axis=0)
+    p_set, q_set = base[:, 0] * walk[..., 0], base[:, 1] * walk[..., 1]
+    for i, dg in enumerate(cfg.dgs):
+        p_set[:, i] = np.clip(p_set[:, i], *dg.p_limits)
+        q_set[:, i] = np.clip(q_set[:, i], *dg.q_limits)
+    return base_p * scale, base_q * scale, p_set, q_set
