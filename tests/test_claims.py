@@ -1,0 +1,119 @@
+"""The paper's qualitative claims on fixed seeds (the case-study set-up of train/reproduce.py)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from rhpc_env import sim, studies
+
+SEEDS = [0, 1, 2]
+
+
+@pytest.fixture(scope="module")
+def case_metrics():
+    out = {}
+    for mode in ("grid_connected", "islanded"):
+        for protocol in ("rhpc", "traditional"):
+            run = studies.run_case(studies.case_study_config(mode, protocol), SEEDS)
+            out[(mode, protocol)] = studies.case_metrics(run)
+    return out
+
+
+@pytest.mark.parametrize("mode", ["grid_connected", "islanded"])
+def test_rhpc_band_is_narrower_than_traditional(case_metrics, mode):
+    """On the mean over the seeds: seed by seed the margin varies (grid-connected the PCC absorbs
+    most of the ramp; islanded one seed of three keeps the traditional band narrow), see the
+    README's results."""
+    rhpc = case_metrics[(mode, "rhpc")]["band_p_active"]
+    trad = case_metrics[(mode, "traditional")]["band_p_active"]
+    assert rhpc.mean() < trad.mean(), (rhpc, trad)
+
+
+@pytest.mark.parametrize("mode", ["grid_connected", "islanded"])
+def test_traditional_winds_up_rhpc_stays_in_box(case_metrics, mode):
+    rhpc, trad = case_metrics[(mode, "rhpc")], case_metrics[(mode, "traditional")]
+    assert np.all(trad["gfl_state_violations"] > 0)
+    assert np.all(trad["gfl_state_max"] > 1.0)  # DG2/DG4's box ends at x_P = 0.25
+    assert np.all(rhpc["gfl_state_violations"] == 0)
+    for m in (rhpc, trad):
+        assert np.all(m["gfl_output_violations"] == 0)
+
+
+@pytest.mark.parametrize("mode", ["grid_connected", "islanded"])
+def test_traditional_sharing_does_not_recover_after_the_ramp(case_metrics, mode):
+    """Wound-up GFL setpoints keep the sharing off after the load falls; RHPC re-converges."""
+    rhpc = case_metrics[(mode, "rhpc")]["band_p_all_end"]
+    trad = case_metrics[(mode, "traditional")]["band_p_all_end"]
+    assert np.all(rhpc < 0.01) and np.all(trad > 3 * rhpc)
+
+
+def test_islanded_gfm_q_sync_within_paper_bound(case_metrics):
+    assert np.all(case_metrics[("islanded", "rhpc")]["gfm_sync_q"] < 0.036)
+
+
+def _attack_run(mode, injection, attention_on, steps=600):
+    """Max |state| and liveness under a constant or growing injection on one link per node.
+
+    The state is the paper's x = u: the commanded increments s (islanded, the GFMs' measured
+    outputs cannot run away, their sum is pinned by the load; their setpoints and the frequency
+    can), and the measured x."""
+    cfg = studies.case_study_config(mode, "rhpc", attack=None)
+    att = dataclasses.replace(cfg.control.attention, enabled=attention_on)
+    cfg = dataclasses.replace(cfg, control=dataclasses.replace(cfg.control, attention=att))
+    params = sim.make_params(cfg)
+    state = sim.reset(params, sim.rngs_from_seeds([0]))
+    worst = 0.0
+    for k in range(steps):
+        phi = injection(k * cfg.dt_s) * np.ones((1, cfg.n_dg, cfg.n_dg, 2))
+        state, _ = sim.step(params, state, injection=phi)
+        worst = max(worst, float(np.abs(state.x).max()), float(np.abs(state.s).max()))
+        if not state.alive[0]:
+            break
+    return worst, bool(state.alive[0])
+
+
+def exponential(t):
+    return 0.05 * np.exp(2.0 * max(t - 2.0, 0.0)) if t >= 2.0 else 0.0
+
+
+def huge_bias(t):
+    return 1e12 if t >= 2.0 else 0.0
+
+
+@pytest.mark.parametrize("mode", ["grid_connected", "islanded"])
+@pytest.mark.parametrize("injection", [exponential, huge_bias], ids=["exponential", "bias1e12"])
+def test_attention_bounds_unbounded_fdi_plain_averaging_diverges(mode, injection):
+    bounded, alive = _attack_run(mode, injection, attention_on=True)
+    assert alive and bounded < 1.0
+    diverged, alive_plain = _attack_run(mode, injection, attention_on=False)
+    assert not alive_plain or diverged > 10.0, diverged
+
+
+def test_shipped_lstm_beats_hold_on_held_out_runs():
+    """One-step RMSE on lost packets, on attack-free runs whose seeds the training never saw."""
+    from rhpc_env.config import load_config
+    from rhpc_env.control.predictor import make_predictor
+
+    cfg = load_config("islanded")
+    cfg = dataclasses.replace(cfg, load=dataclasses.replace(cfg.load, profile="ramp+ou"))
+    truth = sim.attack_free_trajectories(cfg, [9001, 9002, 9003], 600)  # (R, T + 1, N, 2)
+    streams = truth.transpose(0, 2, 1, 3).reshape(-1, truth.shape[1], 2)  # (R N, T + 1, 2)
+    rng = np.random.default_rng(77)
+    lost = rng.random(streams.shape[:2]) < 0.1
+    lost[:, 0] = False
+    rmse = {}
+    for kind in ("hold", "lstm"):
+        pred = make_predictor(kind)
+        state = pred.init_state((len(streams),), streams[:, 0])
+        err = []
+        for k in range(1, streams.shape[1]):
+            guess = pred.predict(state).copy()
+            fresh = ~lost[:, k]
+            err.append(np.where(lost[:, k, None], guess - streams[:, k], np.nan))
+            state = pred.update(state, np.where(fresh[:, None], streams[:, k], guess), fresh)
+        rmse[kind] = float(np.sqrt(np.nanmean(np.square(err))))
+    ratio = rmse["lstm"] / rmse["hold"]
+    print(f"held-out RMSE on lost packets: hold {rmse['hold']:.5f}, lstm {rmse['lstm']:.5f}, "
+          f"ratio {ratio:.3f}")
+    assert ratio < 1.0
