@@ -179,8 +179,8 @@ def covert_rate(cfg: AttackConfig, detector: DetectorConfig) -> np.ndarray:
 class AttackState:
     """Per-episode state of a :class:`ScriptedAttack` (updated in place by ``inject``).
 
-    ``sign``/``phase``: (B, N, N, 2) per-link draws (1 / 0 when not random). ``buffer``: (B, L, N, N, 2) replay recording (None for
-    other kinds), ``L`` = record steps.
+    ``sign``/``phase``: (B, N, N, 2) per-link draws (1 / 0 when not random). ``buffer``:
+    (B, L, N, N, 2) replay recording (None for other kinds), ``L`` = record steps.
     """
 
     batch: int
