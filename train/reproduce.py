@@ -102,9 +102,11 @@ def plot_case(run: studies.CaseRun, title: str, path: Path) -> None:
         (axes[1, 0], run.q_mvar[0], "reactive power (MVAr)"),
         (axes[1, 1], run.x[0, :, :, 1], "standardized reactive increment x_Q"),
     ]
+    styles = ["-", "--", "-", "--", "-."]  # DG1/DG3 and DG2/DG4 overlap by symmetry
     for ax, data, label in panels:
         for i, name in enumerate(names):
-            ax.plot(run.t, data[:, i], label=f"{name} ({kinds[i]})", lw=1.2)
+            ax.plot(run.t, data[:, i], styles[i % len(styles)], label=f"{name} ({kinds[i]})",
+                    lw=1.2)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.axvline(run.cfg.fdi.start_s, color="k", ls=":", lw=0.8)
