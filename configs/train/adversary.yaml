@@ -1,0 +1,26 @@
+# Defaults of train/adversary.py: a stealthy FDI attacker (SB3 PPO) against the RHPC reference
+# defender. Every key is also a command-line flag (python train/adversary.py --help).
+env: RHPC-Islanded-v0          # or RHPC-GridConnected-v0
+num_envs: 16                   # envs in the batched vector env
+total_timesteps: 400000        # env steps over all envs
+n_steps: 256                   # PPO rollout length per env (rollout = n_steps * num_envs)
+batch_size: 1024
+n_epochs: 5
+learning_rate: 3.0e-4
+gamma: 0.99
+gae_lambda: 0.95
+ent_coef: 0.0
+net_arch: [64, 64]
+seed: 0                        # seeds PPO and the envs (env b gets seed + b)
+checkpoint_every: 50000        # env steps between atomic checkpoints
+eval_seeds: 16                 # held-out episodes per attacker in the final report
+eval_seed_start: 100000        # held-out seeds: eval_seed_start .. + eval_seeds - 1
+threads: 2                     # torch threads
+out: runs/adversary            # model, checkpoints, tensorboard logs, report
+resume: false                  # continue from out/checkpoints/latest.json
+# env options (rhpc_env.envs.core.EnvOptions)
+phi_max: 1.0                   # injection scale, x units (a fraction of the sender's base)
+rate_form: false
+knowledge: links               # the attacker sees its links only
+lambda_alarm: 0.1              # reward penalty per alarm on its links
+energy_cost: 0.01

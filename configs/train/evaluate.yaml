@@ -1,0 +1,12 @@
+# Defaults of train/evaluate.py: the robustness matrix (defenders x attackers x modes).
+modes: [islanded, grid_connected]
+defenders: [rhpc, rhpc-no-attention, traditional, wmsr, median]
+attackers: [none, bias, ramp, sinusoid, exponential, replay, covert]
+defender_models: {}            # label -> SB3 .zip of an RL-tuned defender (shown as a defender)
+attacker_models: {}            # label -> SB3 .zip of a learned attacker (shown as an attacker)
+seeds: 8                       # episodes per cell
+seed_start: 200000             # held-out seeds
+episode_steps: 600
+out: results/evaluate
+phi_max: 1.0                   # env options shared by every cell
+rate_form: false

@@ -1,0 +1,877 @@
+"""The batched RL core: B environments over one ``rhpc_env.sim`` batch, actions in, arrays out.
+
+Every RL front end of the project (the PettingZoo ``ParallelEnv`` with B = 1, the Gymnasium
+single-agent views with B = 1, the Gymnasium ``VectorEnv`` and the Stable-Baselines3 ``VecEnv``
+with B = N) is a thin layer over :class:`RHPCCore`, so they share one definition of the spaces,
+observations, rewards and episode ends. The specification of those (tables, reward formulas,
+episode end, options) is the docstring of :class:`rhpc_env.envs.parallel.RHPCParallelEnv`.
+
+Layout of the sim batch. Rows 0..B-1 are the environments; when the attacker learns, rows
+B..2B-1 are their attack-free twins (``attacked`` False): env b and its twin are reset from
+generators in the same state (the twin's is a deep copy of env b's ``np_random`` taken just
+before ``sim.reset`` draws from it), so they see the same load path, delays, packet losses and
+compromised links, and the twin gets the same defender action (sigma) each step. The twin's
+increments are the reference of the attacker's damage.
+
+Randomness. Env b draws only from its own generator ``rngs[b]`` (seeded by ``reset(seed=...)``
+of the front end; a vector env seeds member b with seed + b, as Gymnasium and SB3 do), in this
+order at each episode start: the scripted-attack index (only when the non-learning attacker has
+more than one attack to choose from), then everything ``sim.reset`` draws (load path, delays,
+losses, compromised links, attack signs/phases). Nothing reads global numpy or torch state, so
+one seed gives one trajectory alone or in a batch (to the power flow's tolerance, ~1e-9: a
+batch iterates until its slowest row converges). Per-env restarts use ``sim.reset_members``.
+
+Performance. One step is one ``sim.step`` on the whole batch plus whole-batch numpy for
+actions, observations, rewards and info (no Python loop over the batch). BLAS is limited to one
+thread inside ``reset``/``step`` (``blas_threads``; restored afterwards): OpenBLAS' threaded
+complex matmul on the power flow's small matrices is ~100x slower than the single-threaded one.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+
+from rhpc_env import sim
+from rhpc_env.config import ScenarioConfig, load_config
+from rhpc_env.control import attention as att
+from rhpc_env.envs.suite import NONE, AttackSuite, resolve_attack_names
+from rhpc_env.grid.powerflow import PowerFlowResult
+
+ROLES = ("attacker", "defender")
+OBS_CLIP = 1e6
+"""Observation features are clipped to [-OBS_CLIP, OBS_CLIP] (NaN -> 0)."""
+TERM_CLIP = 10.0
+"""Every non-negative reward term is clipped to [0, TERM_CLIP] (NaN -> TERM_CLIP)."""
+PHI_CAP = 1e15
+"""The learned attacker's injection is clipped to +-PHI_CAP (x units)."""
+_T_EPS = 1e-9
+
+_USE_CONFIG = "config"
+
+
+@dataclass(frozen=True)
+class EnvOptions:
+    """Keyword options shared by every front end (see the ParallelEnv docstring, "Arguments")."""
+
+    predictor: str | None = None
+    attacks: str | tuple[str, ...] | None = None
+    compromised_links: Any = _USE_CONFIG
+    per_node: int | None = None
+    episode_steps: int | None = None
+    phi_max: float = 1.0
+    rate_form: bool = False
+    knowledge: Literal["links", "full"] = "links"
+    sigma_max: float = 10.0
+    sigma_per_node: bool = False
+    lambda_alarm: float = 0.1
+    energy_cost: float = 0.01
+    false_alarm_cost: float = 0.1
+    freq_scale_hz: float = 0.1
+    twin: bool | None = None
+    blas_threads: int | None = 1
+
+    def __post_init__(self) -> None:
+        def positive(name: str) -> None:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+
+        def nonnegative(name: str) -> None:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+
+        for name in ("phi_max", "sigma_max", "freq_scale_hz"):
+            positive(name)
+        for name in ("lambda_alarm", "energy_cost", "false_alarm_cost"):
+            nonnegative(name)
+        if self.knowledge not in ("links", "full"):
+            raise ValueError(f"knowledge must be 'links' or 'full', got {self.knowledge!r}")
+        if self.predictor not in (None, "hold", "lstm"):
+            raise ValueError(f"predictor must be None, 'hold' or 'lstm', got {self.predictor!r}")
+        if self.blas_threads is not None and int(self.blas_threads) < 1:
+            raise ValueError(f"blas_threads must be None or >= 1, got {self.blas_threads!r}")
+        if self.episode_steps is not None and int(self.episode_steps) < 1:
+            raise ValueError(f"episode_steps must be None or >= 1, got {self.episode_steps!r}")
+        if not isinstance(self.attacks, (str, type(None))):
+            object.__setattr__(self, "attacks", tuple(self.attacks))
+        links = self.compromised_links
+        if links is not None and links != _USE_CONFIG:
+            object.__setattr__(
+                self, "compromised_links", tuple((str(a), str(b)) for a, b in links))
+
+
+def resolve_config(config: str | Path | ScenarioConfig, options: EnvOptions) -> ScenarioConfig:
+    """The scenario with the options that change it applied (validated).
+
+    ``fdi.attack`` is cleared: scripted attacks are run by the core's :class:`AttackSuite`.
+    """
+    cfg = config if isinstance(config, ScenarioConfig) else load_config(config)
+    fdi = cfg.fdi
+    if options.compromised_links != _USE_CONFIG:
+        fdi = dataclasses.replace(fdi, links=options.compromised_links)
+    if options.per_node is not None:
+        fdi = dataclasses.replace(fdi, per_node=int(options.per_node))
+    changes: dict[str, Any] = {"fdi": dataclasses.replace(fdi, attack=None)}
+    if options.episode_steps is not None:
+        changes["episode_steps"] = int(options.episode_steps)
+    return cfg.replace(**changes)
+
+
+@functools.lru_cache(maxsize=16)
+def cached_params(cfg: ScenarioConfig, predictor: str) -> sim.SimParams:
+    """``sim.make_params`` memoised per (scenario, predictor): SimParams is immutable and costs
+    ~0.6 s to build (a pandapower run and the dispatch). Envs of one process share it (the LSTM
+    predictor keeps scratch buffers: step envs of one process from one thread at a time;
+    vectorise across processes with SubprocVecEnv / AsyncVectorEnv, which copy it)."""
+    return sim.make_params(cfg, predictor=predictor)
+
+
+class _BlasLimit:
+    """Context manager: numpy's BLAS limited to ``n`` threads inside, restored on exit."""
+
+    _libs: list | None = None
+
+    def __init__(self, n: int | None) -> None:
+        self.n = n
+        self._old: list[int] = []
+
+    @classmethod
+    def libs(cls) -> list:
+        if cls._libs is None:
+            from threadpoolctl import ThreadpoolController
+
+            cls._libs = list(ThreadpoolController().select(user_api="blas").lib_controllers)
+        return cls._libs
+
+    def __enter__(self) -> None:
+        if self.n is None:
+            return
+        libs = self.libs()
+        self._old = [lib.num_threads for lib in libs]
+        for lib, old in zip(libs, self._old, strict=True):
+            if old != self.n:
+                lib.set_num_threads(self.n)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.n is None:
+            return
+        for lib, old in zip(self.libs(), self._old, strict=True):
+            if old != self.n:
+                lib.set_num_threads(old)
+
+
+def action_to_sigma(a: np.ndarray, sigma_ref: np.ndarray, sigma_max: float) -> np.ndarray:
+    """Defender action in [-1, 1] -> sigma in [0, sigma_max], piecewise linear through the
+    reference: a = -1 -> 0, a = 0 -> sigma_ref (exactly), a = 1 -> sigma_max."""
+    a = np.asarray(a, dtype=float)
+    return np.where(a <= 0.0, sigma_ref * (1.0 + a), sigma_ref + a * (sigma_max - sigma_ref))
+
+
+def sigma_to_action(sigma: np.ndarray, sigma_ref: np.ndarray, sigma_max: float) -> np.ndarray:
+    """Inverse of :func:`action_to_sigma` (sigma clipped to [0, sigma_max] first)."""
+    s = np.clip(np.asarray(sigma, dtype=float), 0.0, sigma_max)
+    ref = np.asarray(sigma_ref, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        low = np.where(ref > 0, s / np.where(ref > 0, ref, 1.0) - 1.0, 0.0)
+        span = sigma_max - ref
+        high = np.where(span > 0, (s - ref) / np.where(span > 0, span, 1.0), 0.0)
+    return np.clip(np.where(s <= ref, low, high), -1.0, 1.0)
+
+
+def clean_action(action: Any, batch: int, size: int, role: str) -> np.ndarray:
+    """(batch, size) float64 action: NaN -> 0, +-inf and out-of-range values clipped to [-1, 1].
+
+    A wrong number of elements raises ValueError (it is a programming error, not physics).
+    """
+    a = np.asarray(action, dtype=np.float64)
+    if a.size != batch * size:
+        raise ValueError(
+            f"{role} action must have {size} values per environment "
+            f"({batch} environment(s)), got shape {a.shape}"
+        )
+    a = np.where(a == a, a.reshape(batch, size), 0.0)  # NaN -> 0
+    np.maximum(a, -1.0, out=a)
+    return np.minimum(a, 1.0, out=a)
+
+
+@dataclass
+class _Source:
+    """The per-link arrays of the last step (or reset) that observations and info read, (B, ...)."""
+
+    fresh: np.ndarray  # (B, N, N) bool
+    used: np.ndarray  # (B, N, N, 2)
+    residual: np.ndarray  # (B, N, N, 2)
+    weights: np.ndarray  # (B, N, N)
+    chi2: np.ndarray  # (B, N, N) bool alarms
+    cusum: np.ndarray
+    attention: np.ndarray
+    any: np.ndarray
+    phi: np.ndarray  # (B, N, N, 2) injection applied
+
+
+@dataclass(frozen=True)
+class Field:
+    """One feature of an observation item: ``width`` values in [low, high]."""
+
+    name: str
+    width: int
+    low: float
+    high: float
+    meaning: str
+
+
+@dataclass(frozen=True)
+class Group:
+    """``count`` consecutive items (slots, links, nodes; 1 for global features) of the same
+    ``fields``, starting at index ``start`` of the observation vector."""
+
+    name: str
+    count: int
+    fields: tuple[Field, ...]
+    start: int
+
+    @property
+    def item_width(self) -> int:
+        return sum(f.width for f in self.fields)
+
+    @property
+    def stop(self) -> int:
+        return self.start + self.count * self.item_width
+
+
+def _build_layout(
+    spec: list[tuple[str, int, list[Field]]],
+) -> tuple[list[Group], np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """Groups, per-index bounds and {field name: index array (count, width), squeezed}."""
+    groups, lows, highs, index = [], [], [], {}
+    start = 0
+    for name, count, fields in spec:
+        g = Group(name, count, tuple(fields), start)
+        groups.append(g)
+        item = np.concatenate([np.full(f.width, f.low) for f in fields])
+        lows.append(np.tile(item, count))
+        highs.append(np.tile(np.concatenate([np.full(f.width, f.high) for f in fields]), count))
+        offset = 0
+        for f in fields:
+            idx = (start + np.arange(count)[:, None] * g.item_width + offset
+                   + np.arange(f.width)[None, :])
+            if f.width == 1:
+                idx = idx[:, 0]
+            index[f.name] = idx[0] if count == 1 else idx
+            offset += f.width
+        start = g.stop
+    return groups, np.concatenate(lows), np.concatenate(highs), index
+
+
+LINK_FIELDS = ("fresh", "chi2", "cusum", "weight", "alarm_chi2", "alarm_cusum", "alarm_attention")
+"""The per-link features, in this order, of an attacker slot (after sent, received, phi) and of
+a defender link."""
+
+
+def _where_rows(mask: np.ndarray, new: np.ndarray, old: np.ndarray) -> np.ndarray:
+    return np.where(mask.reshape((-1,) + (1,) * (old.ndim - 1)), new, old)
+
+
+class RHPCCore:
+    """B microgrid environments (plus their attack-free twins) over one sim batch.
+
+    ``learners``: the roles whose actions come from outside (a subset of ``ROLES``); the others
+    are played by their reference: the attacker by the scripted attacks of ``options.attacks``
+    (one drawn per episode from the env's generator; ``"none"``: no attack), the defender by the
+    scenario's fixed sigma. See :class:`rhpc_env.envs.parallel.RHPCParallelEnv` for the spec.
+    """
+
+    def __init__(
+        self,
+        config: str | Path | ScenarioConfig,
+        num_envs: int,
+        learners: Sequence[str] = ROLES,
+        options: EnvOptions | None = None,
+    ) -> None:
+        options = options or EnvOptions()
+        learners = tuple(r for r in ROLES if r in tuple(learners))
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.options = options
+        self.learners = learners
+        self.attacker_learns = "attacker" in learners
+        self.defender_learns = "defender" in learners
+        self.cfg = cfg = resolve_config(config, options)
+        self.params = params = cached_params(cfg, options.predictor or cfg.control.predictor)
+        self.B = b = int(num_envs)
+        self.N = n = cfg.n_dg
+        self.T = cfg.episode_steps
+        self.dt = cfg.dt_s
+        self.start_s = cfg.fdi.start_s
+        self.adj = params.graph.adj
+        self.names = params.graph.names
+
+        # Who attacks: the learner (external injections) or a suite of scripted attacks.
+        self.suite: AttackSuite | None = None
+        if not self.attacker_learns:
+            names = resolve_attack_names(options.attacks, cfg)
+            if any(name != NONE for name in names):
+                self.suite = AttackSuite(names, cfg)
+                self.params = params = dataclasses.replace(params, attack=self.suite)
+            self.attack_names = names
+        else:
+            self.attack_names = ()
+        self.twin = self.attacker_learns if options.twin is None else bool(options.twin)
+        if self.attacker_learns and not self.twin:
+            raise ValueError("the learning attacker's reward needs the attack-free twin "
+                             "(twin=True)")
+        self.R = 2 * b if self.twin else b
+        self._attacked = np.concatenate([np.ones(b, bool), np.zeros(self.R - b, bool)])
+        self._blas = _BlasLimit(options.blas_threads)
+
+        # Attacker slots: the fixed list of compromised links, or per_node per receiver.
+        fdi = cfg.fdi
+        if fdi.links is not None:
+            seen: set[tuple[int, int]] = set()
+            recv, send, valid = [], [], []
+            for src, dst in fdi.links:
+                i, j = self.names.index(dst), self.names.index(src)
+                recv.append(i)
+                send.append(j)
+                valid.append(bool(self.adj[i, j]) and (i, j) not in seen)
+                seen.add((i, j))
+            self._fixed_slots = (np.array(recv, int), np.array(send, int), np.array(valid, bool))
+            self.S = len(recv)
+        else:
+            self._fixed_slots = None
+            self.S = n * fdi.per_node
+        if self.attacker_learns and self.S == 0:
+            raise ValueError("the attacker has no compromised link (fdi.per_node = 0 or no links)")
+
+        # Defender links (receiver i, sender j) in row-major order of adj.
+        self.link_recv, self.link_send = (a.astype(int) for a in np.nonzero(self.adj))
+        self.E = len(self.link_recv)
+        self._link_flat = (np.arange(b)[:, None] * n * n
+                           + (self.link_recv * n + self.link_send)[None, :])
+        self.sigma_ref = np.asarray(params.sigma, dtype=float)
+        if options.sigma_max < self.sigma_ref.max():
+            raise ValueError(f"sigma_max = {options.sigma_max} must be >= the scenario's sigma "
+                             f"{self.sigma_ref.tolist()}")
+        self.att_dim = 2 * self.S
+        self.def_dim = 3 * n if options.sigma_per_node else 3
+        self._build_spaces()
+        self._inv_std = 1.0 / np.asarray(cfg.detectors.residual_std, dtype=float)
+        self._dg_bus = np.broadcast_to(params.feeder.dg_bus, (b, n))
+        self._inj = np.zeros((self.R, n, n, 2)) if self.attacker_learns else None
+
+        self.rngs: list[np.random.Generator | None] = [None] * b
+        self.state: sim.SimState | None = None
+        self._kind = np.zeros(b, dtype=np.int64)
+        self._table: np.ndarray | None = None
+
+    # ----------------------------------------------------------------------------------------
+    # spaces
+
+    def _build_spaces(self) -> None:
+        s, n, e = self.S, self.N, self.E
+        big = OBS_CLIP
+        link_fields = [
+            Field("fresh", 1, 0.0, 1.0, "1 if a packet was delivered on the link this step"),
+            Field("chi2", 1, 0.0, big, "chi-square statistic sum_m (r_m / std_m)^2 this step"),
+            Field("cusum", 1, 0.0, big, "CUSUM statistic g"),
+            Field("weight", 1, 0.0, 1.0, "attention weight a_ij of the link"),
+            Field("alarm_chi2", 1, 0.0, 1.0, "chi-square alarm this step"),
+            Field("alarm_cusum", 1, 0.0, 1.0, "CUSUM alarm this step"),
+            Field("alarm_attention", 1, 0.0, 1.0, "attention-weight alarm this step"),
+        ]
+        time_fields = [
+            Field("time", 1, 0.0, 1.0, "k / T"),
+            Field("active", 1, 0.0, 1.0, "1 if injections act at the next step (k dt >= start_s)"),
+        ]
+        att = [
+            ("slot", s, [
+                Field("sent", 2, -big, big, "true value x_j(k - tau) of the last packet delivered "
+                      "on the slot (P, Q), before the injection"),
+                Field("received", 2, -big, big, "what the receiver got on the slot (P, Q)"),
+                Field("phi", 2, -big, big, "current injection phi / phi_max (P, Q)"),
+                *link_fields,
+                Field("valid", 1, 0.0, 1.0, "1 if the slot is a compromised link"),
+            ]),
+            ("global", 1, time_fields),
+        ]
+        if self.options.knowledge == "full":
+            att += [
+                ("node", n, [Field("x", 2, -big, big, "x_i of every DG (P, Q)"),
+                             Field("activation", 2, 0.0, 1.0, "activation flags a^ac_i (P, Q)")]),
+                ("reference", 1, [Field("ref", 2, -big, big, "SCADA reference (P, Q)")]),
+            ]
+        dfd = [
+            ("node", n, [
+                Field("x", 2, -big, big, "standardized increment x_i (P, Q)"),
+                Field("spread", 2, 0.0, big, "max - min over x_i and the values DG i used for "
+                      "its neighbours (P, Q)"),
+                Field("activation", 2, 0.0, 1.0, "activation flags a^ac_i (P, Q); 0 = saturated"),
+            ]),
+            ("global", 1, [
+                Field("ref", 2, -big, big, "SCADA reference Delta x^ref (P, Q)"),
+                Field("freq", 1, -big, big, "frequency deviation / freq_scale_hz"),
+            ]),
+            ("link", e, link_fields),
+            ("time", 1, time_fields),
+        ]
+        self.layouts: dict[str, list[Group]] = {}
+        self.observation_spaces: dict[str, spaces.Box] = {}
+        self.action_spaces: dict[str, spaces.Box] = {}
+        self._bounds: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._index: dict[str, dict[str, np.ndarray]] = {}
+        for role, spec in (("attacker", att), ("defender", dfd)):
+            groups, low, high, index = _build_layout(spec)
+            low32, high32 = low.astype(np.float32), high.astype(np.float32)
+            self.layouts[role] = groups
+            self.observation_spaces[role] = spaces.Box(low32, high32, low.shape, np.float32)
+            self._bounds[role] = (low32.astype(np.float64), high32.astype(np.float64))
+            self._index[role] = index
+        for role, dim in (("attacker", self.att_dim), ("defender", self.def_dim)):
+            self.action_spaces[role] = spaces.Box(-1.0, 1.0, (max(dim, 1),), np.float32)
+
+    def obs_indices(self, role: str) -> dict[str, np.ndarray]:
+        """{feature name: indices into ``role``'s observation}: (count, width) for per-item
+        features (width-1 features (count,)), (width,) or a scalar for global ones. E.g.
+        ``obs[..., core.obs_indices("attacker")["phi"]]`` is (..., S, 2)."""
+        return dict(self._index[role])
+
+    # ----------------------------------------------------------------------------------------
+    # seeding and resets
+
+    def seed(self, seeds: Sequence[int | None]) -> None:
+        """Seed env b's generator with seeds[b] (None: keep it, or draw one from OS entropy)."""
+        if len(seeds) != self.B:
+            raise ValueError(f"need {self.B} seeds, got {len(seeds)}")
+        for b, s in enumerate(seeds):
+            if s is not None or self.rngs[b] is None:
+                self.rngs[b] = seeding.np_random(None if s is None else int(s))[0]
+
+    def reset(self, options: dict[str, Any] | None = None) -> None:
+        """Start a new episode in every env (from the current generators; seed first)."""
+        self._restart(np.ones(self.B, dtype=bool), options)
+
+    def reset_rows(self, mask: np.ndarray, options: dict[str, Any] | None = None) -> None:
+        """Start a new episode in the envs where ``mask`` (B,) is True; the others continue."""
+        mask = np.asarray(mask, dtype=bool)
+        if self.state is None:  # nothing to keep yet: start every env
+            mask = np.ones(self.B, dtype=bool)
+        if mask.any():
+            self._restart(mask, options)
+
+    def _restart(self, mask: np.ndarray, options: dict[str, Any] | None) -> None:
+        b = self.B
+        if any(self.rngs[i] is None for i in np.flatnonzero(mask)):
+            self.seed([None] * b)
+        idx = np.flatnonzero(mask)
+        rngs = [self.rngs[i] for i in idx]
+        kinds = np.zeros(len(idx), dtype=np.int64)
+        if self.suite is None and (options or {}).get("attack") is not None:
+            raise ValueError("options['attack'] needs a scripted attacker (the attacker role is "
+                             "learning, or attacks='none')")
+        if self.suite is not None:
+            if self.suite.k > 1:
+                kinds = np.array([int(r.integers(self.suite.k)) for r in rngs], dtype=np.int64)
+            forced = (options or {}).get("attack")
+            if forced is not None:
+                if forced not in self.suite.names:
+                    raise ValueError(f"options['attack'] = {forced!r} is not one of the "
+                                     f"suite's attacks {list(self.suite.names)}")
+                kinds[:] = self.suite.names.index(forced)
+        twins = [copy.deepcopy(r) for r in rngs] if self.twin else []
+        full = self.state is None or mask.all()
+        mask_r = np.concatenate([mask, mask]) if self.twin else mask
+        with self._blas:
+            if full:
+                state = sim.reset(self.params, rngs + twins, attacked=self._attacked)
+            else:
+                old = self.state
+                state = sim.reset_members(self.params, old, mask_r, rngs + twins,
+                                          attacked=self._attacked)
+                if state.grid is old.grid:  # reset_members does not splice the grid: do it
+                    state = dataclasses.replace(state, grid=self._splice_grid(state, mask_r))
+        self._kind = kinds if full else self._kind.copy()
+        if not full:
+            self._kind[idx] = kinds
+        if self.suite is not None:
+            kind_r = np.concatenate([self._kind, self._kind]) if self.twin else self._kind
+            state = dataclasses.replace(state, attack=AttackSuite.with_kinds(state.attack, kind_r))
+        self.state = state
+        self._reset_slots(mask, full)
+        self._reset_source(mask, full)
+
+    def _splice_grid(self, state: sim.SimState, mask_r: np.ndarray) -> PowerFlowResult:
+        """The grid result with the restarted rows' initial power flow (x = 0 at k = 0)."""
+        p = self.params
+        rows = int(mask_r.sum())
+        fresh = sim._power_flow(p, state.load_path[mask_r, 0], np.tile(p.p_base, (rows, 1)),
+                                np.tile(p.q_base, (rows, 1)), None)
+        old = state.grid
+        out = {}
+        for f in dataclasses.fields(PowerFlowResult):
+            a, new = getattr(old, f.name), getattr(fresh, f.name)
+            if isinstance(a, np.ndarray):
+                a = a.copy()
+                a[mask_r] = new
+            elif f.name == "iterations":
+                a = max(a, new)
+            out[f.name] = a
+        return PowerFlowResult(**out)
+
+    def _reset_slots(self, mask: np.ndarray, full: bool) -> None:
+        b, n, s = self.B, self.N, self.S
+        if self._fixed_slots is not None:
+            recv, send, valid = (np.broadcast_to(a, (b, s)) for a in self._fixed_slots)
+            valid = valid & self.state.compromised[:b][np.arange(b)[:, None], recv, send]
+        else:
+            per = self.cfg.fdi.per_node
+            comp = self.state.compromised[:b]
+            order = np.argsort(~comp, axis=2, kind="stable")[:, :, :per]  # (B, N, P)
+            valid = np.take_along_axis(comp, order, axis=2).reshape(b, s)
+            send = order.reshape(b, s)
+            recv = np.broadcast_to(np.repeat(np.arange(n), per), (b, s))
+        self.slot_recv, self.slot_send, self.slot_valid = recv, send, valid
+        self._slot_flat = np.arange(b)[:, None] * n * n + recv * n + send
+        self._n_valid = np.maximum(valid.sum(axis=1), 1)
+        held = self.state.held[:b].reshape(-1, 2)[self._slot_flat]
+        if full:
+            self._phi = np.zeros((b, s, 2))
+            self._seen_true, self._seen_recv = held, held.copy()
+        else:
+            m = mask[:, None, None]
+            self._phi = np.where(m, 0.0, self._phi)
+            self._seen_true = np.where(m, held, self._seen_true)
+            self._seen_recv = np.where(m, held, self._seen_recv)
+
+    def _reset_source(self, mask: np.ndarray, full: bool) -> None:
+        b, n = self.B, self.N
+        st = self.state
+        zeros_b = np.zeros((b, n, n), dtype=bool)
+        fresh = _Source(
+            fresh=zeros_b, used=st.held[:b], residual=np.zeros((b, n, n, 2)),
+            weights=att.attention_weights(st.attention.scores[:b], self.adj),
+            chi2=zeros_b, cusum=zeros_b, attention=zeros_b, any=zeros_b,
+            phi=np.zeros((b, n, n, 2)),
+        )
+        zero_terms = self._zero_terms()
+        self._table = None
+        if full:
+            self._src = fresh
+            self.terms = zero_terms
+            return
+        self._src = _Source(**{
+            f.name: _where_rows(mask, getattr(fresh, f.name), getattr(self._src, f.name))
+            for f in dataclasses.fields(_Source)})
+        self.terms = {k: np.where(mask, 0.0, v) for k, v in self.terms.items()}
+
+    def _zero_terms(self) -> dict[str, np.ndarray]:
+        names = ["band", "tracking", "freq", "false_alarms"]
+        if self.attacker_learns:
+            names = ["damage", "own_alarms", "energy"] + names
+        return {k: np.zeros(self.B) for k in names}
+
+    # ----------------------------------------------------------------------------------------
+    # stepping
+
+    def injection_active(self) -> np.ndarray:
+        """(B,) bool: injections act at the next step (its t = k dt >= fdi.start_s)."""
+        return self.state.k[: self.B] * self.dt + _T_EPS >= self.start_s
+
+    def step(
+        self, attacker_action: Any = None, defender_action: Any = None
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+        """Advance every env one step. Returns (rewards {role: (B,)}, terminated, truncated).
+
+        Actions: (B, dim) (or anything of B * dim elements) for the learning roles; ignored for
+        the others. NaN -> 0; +-inf and out-of-range values are clipped to [-1, 1].
+        """
+        if self.state is None:
+            raise RuntimeError("call reset() before step()")
+        b, s, opt = self.B, self.S, self.options
+        active = self.injection_active()
+        injection = None
+        if self.attacker_learns:
+            a = clean_action(attacker_action, b, self.att_dim, "attacker").reshape(b, s, 2)
+            on = active[:, None, None] & self.slot_valid[:, :, None]
+            if opt.rate_form:
+                new = np.minimum(np.maximum(self._phi + opt.phi_max * a, -PHI_CAP), PHI_CAP)
+                phi = np.where(on, new, self._phi)
+            else:
+                phi = np.where(on, opt.phi_max * a, 0.0)
+            self._phi = phi
+            injection = self._inj
+            injection.fill(0.0)
+            injection.reshape(-1, 2)[self._slot_flat] = phi
+        sigma = None
+        if self.defender_learns:
+            a = clean_action(defender_action, b, self.def_dim, "defender")
+            shape = (b, self.N, 3) if opt.sigma_per_node else (b, 3)
+            sigma = action_to_sigma(a.reshape(shape), self.sigma_ref, opt.sigma_max)
+            if self.twin:
+                sigma = np.concatenate([sigma, sigma])
+        with self._blas:
+            state, info = sim.step(self.params, self.state, injection=injection, sigma=sigma)
+        self.state = state
+        al = info.alarms
+        self._table = None
+        src = self._src = _Source(
+            fresh=info.fresh[:b], used=info.used[:b], residual=info.residual[:b],
+            weights=info.attention_weights[:b], chi2=al["chi2"][:b], cusum=al["cusum"][:b],
+            attention=al["attention"][:b], any=al["any"][:b], phi=info.phi[:b],
+        )
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            if self.attacker_learns:
+                fi = self._slot_flat
+                fs = src.fresh.reshape(-1)[fi][..., None]
+                used = src.used.reshape(-1, 2)[fi]
+                self._seen_true = np.where(fs, used - src.phi.reshape(-1, 2)[fi],
+                                           self._seen_true)
+                self._seen_recv = np.where(fs, used, self._seen_recv)
+            rewards = self._rewards(active)
+        return rewards, ~state.alive[:b], state.k[:b] >= self.T
+
+    def _attack_on(self, active: np.ndarray) -> np.ndarray:
+        if self.attacker_learns:
+            return active
+        if self.suite is None:
+            return np.zeros(self.B, dtype=bool)
+        return active & self.suite.is_attack[self._kind]
+
+    def _rewards(self, active: np.ndarray) -> dict[str, np.ndarray]:
+        """Rewards of the step just taken; the terms go to ``self.terms`` (see the spec).
+
+        band and tracking are the one-step versions of :func:`rhpc_env.metrics.spread` (mean
+        over P and Q; 0 with no active DG) and :func:`rhpc_env.metrics.reference_tracking_error`
+        over the active DGs, written out here to keep the step cheap (a test checks they agree).
+        """
+        b, st, opt = self.B, self.state, self.options
+        x = st.x[:b]
+        on = st.act[:b] > 0.5  # (B, N, 2) active (unsaturated) DGs
+        learns = self.attacker_learns
+        parts = np.empty((5 if learns else 3, b))  # band, tracking, freq[, damage, energy]
+        hi = np.where(on, x, -np.inf).max(axis=1)
+        lo = np.where(on, x, np.inf).min(axis=1)
+        np.maximum(hi - lo, 0.0).sum(axis=1, out=parts[0])  # no active DG: -inf -> 0
+        parts[0] *= 0.5
+        err = np.abs(x - st.ref[:b, None, :]) * on
+        np.divide(err.sum(axis=(1, 2)), np.maximum(np.count_nonzero(on, axis=(1, 2)), 1),
+                  out=parts[1])
+        np.multiply(np.abs(st.grid.freq_dev_hz[:b]), 1.0 / opt.freq_scale_hz, out=parts[2])
+        if learns:
+            np.multiply(np.abs(x - st.x[b:]).sum(axis=(1, 2)), 0.5 / self.N, out=parts[3])
+            np.divide(np.square(self._phi).sum(axis=(1, 2)) * (1.0 / opt.phi_max**2),
+                      self._n_valid, out=parts[4])
+        np.copyto(parts, TERM_CLIP, where=parts != parts)  # NaN -> TERM_CLIP
+        np.minimum(np.maximum(parts, 0.0, out=parts), TERM_CLIP, out=parts)
+        dead = ~st.alive[:b]
+        if dead.any():  # a failed power flow: the worst value of every physical term
+            parts[: 4 if learns else 3, dead] = TERM_CLIP
+        attacked = st.compromised[:b] & self._attack_on(active)[:, None, None]
+        alarms = self._src.any
+        false_alarms = np.count_nonzero(alarms & ~attacked, axis=(1, 2)).astype(float)
+        terms = {"band": parts[0], "tracking": parts[1], "freq": parts[2],
+                 "false_alarms": false_alarms}
+        rewards = {"defender": -(parts[0] + parts[1] + parts[2])
+                   - opt.false_alarm_cost * false_alarms}
+        if learns:
+            own = np.count_nonzero(alarms & attacked, axis=(1, 2)).astype(float)
+            terms.update(damage=parts[3], own_alarms=own, energy=parts[4])
+            rewards["attacker"] = parts[3] - opt.lambda_alarm * own - opt.energy_cost * parts[4]
+        self.terms = terms
+        return rewards
+
+    # ----------------------------------------------------------------------------------------
+    # observations and info
+
+    def observe(self, role: str) -> np.ndarray:
+        """(B, dim) float32 observation of ``role`` for every env (a new array)."""
+        with np.errstate(over="ignore", invalid="ignore"):
+            buf = self._observe_attacker() if role == "attacker" else self._observe_defender()
+        low, high = self._bounds[role]
+        np.maximum(buf, low, out=buf)  # NaN stays NaN here ...
+        np.minimum(buf, high, out=buf)
+        np.copyto(buf, 0.0, where=buf != buf)  # ... and becomes 0
+        return buf.astype(np.float32)
+
+    def _link_table(self) -> np.ndarray:
+        """(B * N * N, 7) the LINK_FIELDS of every link of the last step (cached per step)."""
+        if self._table is not None:
+            return self._table
+        b, nn, src = self.B, self.N * self.N, self._src
+        t = np.empty((b, nn, len(LINK_FIELDS)))
+        t[:, :, 0] = src.fresh.reshape(b, nn)
+        z = src.residual.reshape(b, nn, 2) * self._inv_std
+        t[:, :, 1] = (z * z).sum(axis=-1)
+        t[:, :, 2] = self.state.detectors.g[:b].reshape(b, nn)
+        t[:, :, 3] = src.weights.reshape(b, nn)
+        t[:, :, 4] = src.chi2.reshape(b, nn)
+        t[:, :, 5] = src.cusum.reshape(b, nn)
+        t[:, :, 6] = src.attention.reshape(b, nn)
+        self._table = t = t.reshape(b * nn, len(LINK_FIELDS))
+        return t
+
+    def _time_features(self, buf: np.ndarray, at: int) -> None:
+        buf[:, at] = self.state.k[: self.B] * (1.0 / self.T)
+        buf[:, at + 1] = self.injection_active()
+
+    def _observe_attacker(self) -> np.ndarray:
+        b, s, st = self.B, self.S, self.state
+        groups = self.layouts["attacker"]
+        buf = np.empty((b, self.observation_spaces["attacker"].shape[0]))
+        slot = buf[:, : groups[0].stop].reshape(b, s, groups[0].item_width)
+        slot[:, :, 0:2] = self._seen_true
+        slot[:, :, 2:4] = self._seen_recv
+        slot[:, :, 4:6] = self._phi * (1.0 / self.options.phi_max)
+        slot[:, :, 6:13] = self._link_table()[self._slot_flat]
+        slot[:, :, 13] = self.slot_valid
+        self._time_features(buf, groups[1].start)
+        if len(groups) > 2:
+            node = buf[:, groups[2].start: groups[2].stop].reshape(b, self.N, 4)
+            node[:, :, 0:2] = st.x[:b]
+            node[:, :, 2:4] = st.act[:b]
+            buf[:, groups[3].start: groups[3].stop] = st.ref[:b]
+        return buf
+
+    def _observe_defender(self) -> np.ndarray:
+        b, n, st = self.B, self.N, self.state
+        node_g, glob_g, link_g, time_g = self.layouts["defender"]
+        buf = np.empty((b, self.observation_spaces["defender"].shape[0]))
+        x = st.x[:b]
+        used = self._src.used
+        link = self.adj[None, :, :, None]
+        hi = np.maximum(np.where(link, used, -np.inf).max(axis=2), x)
+        lo = np.minimum(np.where(link, used, np.inf).min(axis=2), x)
+        node = buf[:, : node_g.stop].reshape(b, n, 6)
+        node[:, :, 0:2] = x
+        np.subtract(hi, lo, out=node[:, :, 2:4])
+        node[:, :, 4:6] = st.act[:b]
+        g0 = glob_g.start
+        buf[:, g0: g0 + 2] = st.ref[:b]
+        buf[:, g0 + 2] = st.grid.freq_dev_hz[:b] * (1.0 / self.options.freq_scale_hz)
+        buf[:, link_g.start: link_g.stop] = self._link_table()[self._link_flat].reshape(b, -1)
+        self._time_features(buf, time_g.start)
+        return buf
+
+    def info(self, row: int | None = None) -> dict[str, Any]:
+        """The batch info (every value an array with the env axis B first), or env ``row``'s
+        (arrays of that env, scalars as Python bool / int / float / str); see the spec.
+
+        Every array is new on each call or a view of arrays the sim made new on this step (the
+        constant ones are copied), so info from different steps never shares memory.
+        """
+        st = self.state
+        g = st.grid
+        if row is None:
+            r: Any = slice(0, self.B)
+
+            def scalar(v: np.ndarray) -> Any:
+                return v[r]
+        else:
+            r = int(row)
+
+            def scalar(v: np.ndarray) -> Any:
+                return v[r].item()
+
+        info = {
+            "grid": {
+                "vm_pu": g.vm_pu[r], "va_degree": g.va_degree[r],
+                "p_dg_mw": g.p_dg_mw[r], "q_dg_mvar": g.q_dg_mvar[r],
+                "dg_bus": self._dg_bus[r].copy(),
+                "p_load_mw": g.p_load_mw[r], "q_load_mvar": g.q_load_mvar[r],
+                "p_pcc_mw": scalar(g.p_pcc_mw), "q_pcc_mvar": scalar(g.q_pcc_mvar),
+                "freq_dev_hz": scalar(g.freq_dev_hz), "converged": scalar(g.converged),
+            },
+            "x": st.x[r],
+            "saturated": st.act[r] < 0.5,
+            "alarms": self._src.any[r],
+            "powerflow_converged": scalar(st.alive),
+            "reward_terms": {k: scalar(v) for k, v in self.terms.items()},
+            "k": scalar(st.k),
+            "compromised": st.compromised[r].copy(),
+            "phi": self._src.phi[r],
+        }
+        if self.suite is not None:
+            names = self.suite.names
+            info["attack"] = self.suite.names_array[self._kind] if row is None else \
+                names[self._kind[r]]
+        return info
+
+    def render_row(self, row: int = 0) -> dict[str, Any]:
+        """What the renderer records for env ``row`` at the current step."""
+        st, src = self.state, self._src
+        return {
+            "t": float(st.k[row] * self.dt),
+            "x": st.x[row].copy(),
+            "p_dg_mw": st.grid.p_dg_mw[row].copy(),
+            "q_dg_mvar": st.grid.q_dg_mvar[row].copy(),
+            "weights": src.weights[row][self.link_recv, self.link_send],
+            "alarms": src.any[row][self.link_recv, self.link_send],
+            "compromised": st.compromised[row][self.link_recv, self.link_send],
+        }
+
+    def link_labels(self) -> list[str]:
+        """'DGj->DGi' for every defender link l."""
+        return [f"{self.names[j]}->{self.names[i]}"
+                for i, j in zip(self.link_recv, self.link_send, strict=True)]
+
+    def slot_labels(self, row: int = 0) -> list[str]:
+        """'DGj->DGi' for every attacker slot of env ``row`` ('-' for an invalid slot)."""
+        return [f"{self.names[j]}->{self.names[i]}" if v else "-" for i, j, v in zip(
+            self.slot_recv[row], self.slot_send[row], self.slot_valid[row], strict=True)]
+
+
+def row_info(info: dict[str, Any], row: int) -> dict[str, Any]:
+    """One env's info from a batch info: arrays indexed at ``row``, scalars as Python types."""
+    out: dict[str, Any] = {}
+    for key, value in info.items():
+        if isinstance(value, dict):
+            out[key] = row_info(value, row)
+        else:
+            v = value[row]
+            out[key] = v.item() if isinstance(v, np.generic) else v
+    return out
+
+
+def spec_table(core: RHPCCore, role: str) -> str:
+    """A plain-text table of ``role``'s observation layout (groups, fields, bounds, meaning)."""
+    lines = []
+    for g in core.layouts[role]:
+        items = f"{g.count} x {g.item_width}" if g.count > 1 else f"{g.item_width}"
+        lines.append(f"[{g.start}, {g.stop}) {g.name}: {items} values")
+        offset = 0
+        for f in g.fields:
+            at = f"+{offset}" if f.width == 1 else f"+{offset}..{offset + f.width - 1}"
+            lines.append(f"    {at:<8} {f.name:<16} [{f.low:g}, {f.high:g}]  {f.meaning}")
+            offset += f.width
+    return "\n".join(lines)
+
+
+__all__ = [
+    "OBS_CLIP",
+    "PHI_CAP",
+    "ROLES",
+    "TERM_CLIP",
+    "LINK_FIELDS",
+    "EnvOptions",
+    "Field",
+    "Group",
+    "RHPCCore",
+    "action_to_sigma",
+    "cached_params",
+    "clean_action",
+    "resolve_config",
+    "row_info",
+    "sigma_to_action",
+    "spec_table",
+]

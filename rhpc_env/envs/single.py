@@ -1,0 +1,141 @@
+"""Gymnasium single-agent views of the microgrid: the attacker's and the defender's.
+
+* :class:`AttackerEnv` (``RHPC-Islanded-v0``, ``RHPC-GridConnected-v0``): the learner is the
+  attacker; the defender inside is the RHPC reference (the scenario's fixed sigma).
+* :class:`DefenderEnv` (``RHPC-Islanded-Defender-v0``, ``RHPC-GridConnected-Defender-v0``):
+  the learner is the defender; the attacker inside is the scripted attack suite of
+  ``configs/attacks`` (``attacks="suite"``), one attack drawn per episode from ``np_random``
+  (``info["attack"]`` names it; ``reset(options={"attack": name})`` forces one).
+
+Spaces, rewards, info and options are those of the agent of the same name in
+:class:`rhpc_env.envs.parallel.RHPCParallelEnv` (its docstring is the spec); both views are the
+batched core with B = 1.
+
+Episode end: ``terminated`` when a power flow fails (``info["powerflow_converged"]`` False).
+The time limit is the registered ``max_episode_steps`` (600 = the scenarios' T): these views
+never truncate by themselves, Gymnasium's ``TimeLimit`` does. Stepping past the scenario's
+``episode_steps`` (without the wrapper, or with a larger limit) continues with the scenario's
+last random draws held and the time feature at 1; a warning says so at reset when the spec's
+limit exceeds the scenario's horizon. For short episodes pass both, e.g.
+``gymnasium.make(id, episode_steps=60, max_episode_steps=60)``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from rhpc_env.config import ScenarioConfig
+from rhpc_env.envs.core import EnvOptions, RHPCCore
+
+
+class _RoleEnv(gym.Env):
+    """One learning role over the batched core with B = 1 (see the module docstring)."""
+
+    role: str = ""
+    default_options: dict[str, Any] = {}
+    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        config: str | Path | ScenarioConfig = "islanded",
+        render_mode: str | None = None,
+        **options: Any,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of "
+                             f"{self.metadata['render_modes']}, got {render_mode!r}")
+        opts = EnvOptions(**{**self.default_options, **options})
+        self.core = RHPCCore(config, 1, learners=(self.role,), options=opts)
+        self.observation_space = self.core.observation_spaces[self.role]
+        self.action_space = self.core.action_spaces[self.role]
+        self.render_mode = render_mode
+        self._renderer = None
+        self._warned_horizon = False
+        if render_mode is not None:
+            from rhpc_env.render import EpisodeRenderer
+
+            self._renderer = EpisodeRenderer(self.core, render_mode)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._check_horizon()
+        self.core.rngs[0] = self.np_random
+        self.core.reset(options)
+        if self._renderer is not None:
+            self._renderer.reset()
+        return self.core.observe(self.role)[0], self.core.info(0)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self.role == "attacker":
+            rewards, terminated, _ = self.core.step(attacker_action=action)
+        else:
+            rewards, terminated, _ = self.core.step(defender_action=action)
+        obs = self.core.observe(self.role)[0]
+        info = self.core.info(0)
+        if self._renderer is not None:
+            self._renderer.record()
+        return obs, float(rewards[self.role][0]), bool(terminated[0]), False, info
+
+    def render(self) -> np.ndarray | None:
+        if self._renderer is None:
+            gym.logger.warn("render() called without a render_mode (pass render_mode='rgb_array')")
+            return None
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+
+    def _check_horizon(self) -> None:
+        spec = self.spec
+        limit = getattr(spec, "max_episode_steps", None)
+        if not self._warned_horizon and limit is not None and limit > self.core.T:
+            gym.logger.warn(
+                f"max_episode_steps = {limit} exceeds the scenario's episode_steps = "
+                f"{self.core.T}: past it the last random draws are held. Pass "
+                f"max_episode_steps={self.core.T} to gymnasium.make for matching episodes."
+            )
+            self._warned_horizon = True
+
+
+class AttackerEnv(_RoleEnv):
+    """The attacker's view: learnable FDI against the RHPC reference defender.
+
+    Observation and action: the ``attacker`` agent of
+    :class:`rhpc_env.envs.parallel.RHPCParallelEnv` (Box float32; action in [-1, 1]^(2 S), the
+    injections on the S compromised-link slots, scaled by ``phi_max``; NaN -> 0, +-inf and
+    out-of-range values clipped). Reward: damage against the attack-free twin - lambda_alarm *
+    alarms on its links - energy_cost * energy. Arguments: ``config`` (scenario name, YAML path
+    or ScenarioConfig), ``render_mode`` and the keyword options of the ParallelEnv.
+
+    Version history: v0, initial version.
+    """
+
+    role = "attacker"
+
+
+class DefenderEnv(_RoleEnv):
+    """The defender's view: tune the attention sensitivities against the scripted attack suite.
+
+    Observation and action: the ``defender`` agent of
+    :class:`rhpc_env.envs.parallel.RHPCParallelEnv` (action in [-1, 1]^3, or ^(3 N) with
+    ``sigma_per_node``, a = 0 being the scenario's sigma). Reward: -(error band of the active
+    DGs + reference tracking error + |Delta f| / freq_scale_hz) - false_alarm_cost * false
+    alarms. The attacker is one of ``attacks`` (default ``"suite"``: every packaged attack)
+    drawn per episode. Arguments: ``config``, ``render_mode`` and the ParallelEnv's keyword
+    options.
+
+    Version history: v0, initial version.
+    """
+
+    role = "defender"
+    default_options = {"attacks": "suite"}
+
+
+__all__ = ["AttackerEnv", "DefenderEnv"]
