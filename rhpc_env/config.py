@@ -299,6 +299,12 @@ def build_dataclass(tp: Any, value: Any, path: str = "") -> Any:
             raise ConfigError(f"{path}: expected a list of {len(args)} items, got {len(value)}")
         items = enumerate(zip(args, value, strict=True))
         return tuple(build_dataclass(a, v, f"{path}[{i}]") for i, (a, v) in items)
+    if origin is dict:
+        key_tp, value_tp = typing.get_args(tp)
+        if not isinstance(value, dict):
+            raise ConfigError(f"{path}: expected a mapping, got {type(value).__name__}")
+        return {build_dataclass(key_tp, k, f"{path} key"): build_dataclass(value_tp, v,
+                f"{path}[{k!r}]") for k, v in value.items()}
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(f"{path or 'config'}: expected a mapping, got {type(value).__name__}")

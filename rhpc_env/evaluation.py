@@ -1,0 +1,163 @@
+"""Robustness evaluation: a defender against an attacker, both acting through the action spaces.
+
+:func:`evaluate` runs one (defender, attacker) pair on a batch of seeds with the batched core
+(:class:`rhpc_env.envs.core.RHPCCore`, both roles external, the attack-free twin on), so that
+every attacker — none, a scripted attack (:class:`agents.scripted.ScriptedAttackPolicy`) or a
+trained model — is scored by the same damage and the same detectors, and every defender —
+the paper's fixed sigma, an RL-tuned sigma, or another protocol — by the same reward.
+
+Per seed (one episode each) it reports:
+
+* ``defender_return``: the sum of the defender's reward over the episode;
+* ``attacker_return``: the sum of the attacker's reward (damage - alarm penalty - energy);
+* ``damage``: the mean per step of the damage term, mean |x - x_twin| over DGs and P, Q;
+* ``alarm_rate``: alarms on compromised links per compromised link-step while injections act
+  (``fdi.start_s`` on), the share of the attack's packets that a detector flags;
+* ``time_to_detect_s``: from ``fdi.start_s`` to the first alarm on a compromised link (NaN if
+  never);
+* ``collapsed``: the episode ended in a power-flow failure.
+
+A *defender* is a name from :data:`DEFENDERS` (a protocol variant with the reference sigma) or
+``rhpc-tuned`` with a trained defender model; an *attacker* is ``none``, a scripted attack name
+from ``configs/attacks`` or a trained attacker model (a path to an SB3 ``.zip``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rhpc_env.config import ScenarioConfig, load_config
+from rhpc_env.envs.core import EnvOptions, RHPCCore
+
+# name -> changes to the scenario's control section (protocol, attention on/off)
+DEFENDERS: dict[str, dict[str, Any]] = {
+    "rhpc": {},
+    "rhpc-no-attention": {"attention_enabled": False},
+    "traditional": {"protocol": "traditional"},
+    "wmsr": {"protocol": "wmsr"},
+    "median": {"protocol": "median"},
+}
+
+Policy = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Matchup:
+    """One evaluation cell: a defender, an attacker, a scenario, the env options."""
+
+    mode: str
+    defender: str
+    attacker: str
+    defender_model: str | None = None  # an SB3 .zip for "rhpc-tuned"
+    attacker_model: str | None = None  # an SB3 .zip for a learned attacker
+
+
+def defender_config(mode: str | ScenarioConfig, defender: str) -> ScenarioConfig:
+    """The scenario with the defender's protocol variant applied."""
+    cfg = mode if isinstance(mode, ScenarioConfig) else load_config(mode)
+    if defender == "rhpc-tuned":
+        return cfg
+    if defender not in DEFENDERS:
+        raise ValueError(f"unknown defender {defender!r}; known: {sorted(DEFENDERS)} or "
+                         "'rhpc-tuned' with a model")
+    change = DEFENDERS[defender]
+    control = cfg.control
+    if "protocol" in change:
+        control = dataclasses.replace(control, protocol=change["protocol"])
+    if "attention_enabled" in change:
+        control = dataclasses.replace(control, attention=dataclasses.replace(
+            control.attention, enabled=change["attention_enabled"]))
+    return cfg.replace(control=control)
+
+
+def _policy(core: RHPCCore, role: str, name: str, model: str | None) -> Policy:
+    """The policy of a role: reference / none / scripted / trained SB3 model."""
+    from agents import NoAttack, ReferenceDefender, ScriptedAttackPolicy, load_sb3_policy
+
+    if model is not None:
+        return load_sb3_policy(model, deterministic=True)
+    if role == "defender":
+        return ReferenceDefender(core)
+    if name == "none":
+        return NoAttack(core)
+    return ScriptedAttackPolicy(core, name)
+
+
+def evaluate(
+    matchup: Matchup,
+    seeds: Sequence[int],
+    options: EnvOptions | None = None,
+    episode_steps: int | None = None,
+) -> dict[str, np.ndarray]:
+    """Run ``matchup`` once per seed (one batch) and return the per-seed metrics (module doc)."""
+    cfg = defender_config(matchup.mode, matchup.defender)
+    if episode_steps is not None:
+        cfg = cfg.replace(episode_steps=int(episode_steps))
+    opts = dataclasses.replace(options or EnvOptions(), twin=True)
+    core = RHPCCore(cfg, len(seeds), learners=("attacker", "defender"), options=opts)
+    attacker = _policy(core, "attacker", matchup.attacker, matchup.attacker_model)
+    defender = _policy(core, "defender", matchup.defender, matchup.defender_model)
+    for policy in (attacker, defender):
+        if hasattr(policy, "reset"):
+            policy.reset()
+    core.seed(list(seeds))
+    core.reset()
+    b = core.B
+    returns = {"defender": np.zeros(b), "attacker": np.zeros(b)}
+    damage = np.zeros(b)
+    own_alarms = np.zeros(b)
+    link_steps = np.zeros(b)
+    first_alarm = np.full(b, np.nan)
+    alive = np.ones(b, dtype=bool)
+    steps = np.zeros(b)
+    n_links = core.state.compromised[:b].sum(axis=(1, 2))
+    for _ in range(core.T):
+        a_att = attacker(core.observe("attacker"))
+        a_def = defender(core.observe("defender"))
+        active = core.injection_active()
+        rewards, terminated, _ = core.step(attacker_action=a_att, defender_action=a_def)
+        live = alive.astype(float)
+        for role in returns:
+            returns[role] += live * rewards[role]
+        terms = core.terms
+        damage += live * terms["damage"]
+        steps += live
+        counted = alive & active
+        own_alarms += np.where(counted, terms["own_alarms"], 0.0)
+        link_steps += np.where(counted, n_links, 0.0)
+        t = (core.state.k[:b] - 1) * core.dt
+        hit = counted & (terms["own_alarms"] > 0) & np.isnan(first_alarm)
+        first_alarm = np.where(hit, t - core.start_s, first_alarm)
+        alive &= ~terminated
+    with np.errstate(invalid="ignore", divide="ignore"):
+        alarm_rate = np.where(link_steps > 0, own_alarms / link_steps, np.nan)
+    return {
+        "defender_return": returns["defender"],
+        "attacker_return": returns["attacker"],
+        "damage": damage / np.maximum(steps, 1),
+        "alarm_rate": alarm_rate,
+        "time_to_detect_s": first_alarm,
+        "collapsed": ~alive,
+    }
+
+
+def summarise(result: dict[str, np.ndarray]) -> dict[str, float]:
+    """Mean and standard deviation over seeds of every metric (NaN ignored)."""
+    out: dict[str, float] = {}
+    for key, values in result.items():
+        v = np.asarray(values, dtype=float)
+        finite = v[np.isfinite(v)]
+        out[f"{key}_mean"] = float(finite.mean()) if finite.size else float("nan")
+        out[f"{key}_std"] = float(finite.std()) if finite.size else float("nan")
+    return out
+
+
+def model_label(path: str | Path) -> str:
+    """A short label for a trained model file."""
+    return f"learned:{Path(path).stem}"

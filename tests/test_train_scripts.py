@@ -1,0 +1,103 @@
+"""The training scripts end to end with tiny budgets (subprocesses), and checkpoint resume."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY_PPO = ["--num-envs", "2", "--n-steps", "64", "--batch-size", "64", "--eval-seeds", "1",
+            "--threads", "1"]
+
+
+def run(script, *args, timeout=300):
+    proc = subprocess.run([sys.executable, str(ROOT / "train" / script), *map(str, args)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_adversary_smoke(tmp_path):
+    out = tmp_path / "adv"
+    text = run("adversary.py", "--total-timesteps", 256, *TINY_PPO, "--out", out)
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["total_timesteps"] == 256
+    assert set(rep["attackers"]) >= {"learned", "bias", "covert", "exponential"}
+    assert (out / "model.zip").is_file() and "stealthy" in (out / "report.md").read_text()
+    assert "strongest scripted" in text
+
+
+def test_adversary_resume_after_interrupt(tmp_path):
+    out = tmp_path / "adv"
+    total = 2048
+    args = [sys.executable, str(ROOT / "train" / "adversary.py"), "--total-timesteps", total,
+            "--checkpoint-every", 256, *TINY_PPO, "--out", out]
+    proc = subprocess.Popen([str(a) for a in args], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    latest = out / "checkpoints" / "latest.json"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not latest.is_file():
+        time.sleep(0.2)
+    assert latest.is_file(), "no checkpoint was written"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    interrupted_at = json.loads(latest.read_text())["steps"]
+    assert 0 < interrupted_at < total
+    text = run("adversary.py", "--total-timesteps", total, "--checkpoint-every", 256,
+               *TINY_PPO, "--out", out, "--resume")
+    assert "resuming from" in text
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["total_timesteps"] == total
+    from stable_baselines3 import PPO
+
+    assert PPO.load(out / "model.zip", device="cpu").num_timesteps == total
+    checkpoint = out / "checkpoints" / json.loads(latest.read_text())["file"]
+    assert PPO.load(checkpoint, device="cpu").num_timesteps >= interrupted_at
+    assert not list(out.rglob(".*.zip")), "a temporary file was left behind"
+
+
+def test_defender_smoke(tmp_path):
+    out = tmp_path / "def"
+    run("defender.py", "--rounds", 1, "--defender-steps", 128, "--attacker-steps", 128,
+        *TINY_PPO, "--out", out)
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep["defenders"]) == {"paper sigma", "RL-tuned"}
+    assert "learned" in rep["defenders"]["RL-tuned"]
+    assert json.loads((out / "state.json").read_text())["rounds_done"] == 1
+
+
+def test_evaluate_smoke(tmp_path):
+    out = tmp_path / "eval"
+    run("evaluate.py", "--seeds", 1, "--episode-steps", 250, "--modes", '["grid_connected"]',
+        "--defenders", '["rhpc", "median"]', "--attackers", '["none", "exponential"]',
+        "--out", out)
+    rows = (out / "matrix.csv").read_text().splitlines()
+    assert len(rows) == 1 + 2 * 2
+    assert (out / "matrix.png").stat().st_size > 1000
+    assert "median" in (out / "matrix.md").read_text()
+
+
+def test_reproduce_smoke(tmp_path):
+    out = tmp_path / "rep"
+    run("reproduce.py", "--seeds", 1, "--out", out)
+    claims = json.loads((out / "claims.json").read_text())
+    assert {"claim", "mode", "paper", "ours_rhpc", "ours_traditional"} <= set(claims[0])
+    assert len(list(out.glob("*.png"))) == 6
+
+
+def test_bad_argument_is_a_clear_error(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "train" / "adversary.py"), "--env",
+                           "RHPC-Nope-v0", "--out", str(tmp_path)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "--env must be" in proc.stdout + proc.stderr
+
+
+@pytest.mark.slow
+def test_predictor_training_script_synthetic(tmp_path):
+    run("predictor.py", "--synthetic", "--max-minutes", 0.2, "--out", tmp_path / "p.npz")
+    assert (tmp_path / "p.npz").is_file() and (tmp_path / "p.json").is_file()

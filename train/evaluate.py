@@ -1,0 +1,163 @@
+"""The robustness matrix: every defender against every attacker, in both modes.
+
+    python train/evaluate.py                                   # configs/train/evaluate.yaml
+    python train/evaluate.py --attacker-models '{"ppo": "runs/adversary/model.zip"}'
+    python train/evaluate.py --defender-models '{"tuned": "runs/defender/defender.zip"}'
+
+Defenders: RHPC with the paper's sigma, RHPC RL-tuned (when a model is given), RHPC without
+attention, traditional, W-MSR, median. Attackers: none, each scripted attack of configs/attacks
+(through the attacker's action space), each learned model given. For each cell, over ``--seeds``
+held-out seeds on the batched env (``rhpc_env.evaluation.evaluate``): the defender's episodic
+reward (mean and standard deviation), the damage against the attack-free twin and the alarm
+rate. Writes ``matrix.md``, ``matrix.csv`` and ``matrix.png`` (a heatmap of the defender's mean
+episodic reward) under ``--out``, atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # run as a script from a checkout
+    sys.path.insert(0, str(ROOT))
+
+from rhpc_env.envs.core import EnvOptions  # noqa: E402
+from rhpc_env.evaluation import Matchup, evaluate, summarise  # noqa: E402
+from rhpc_env.training import atomic_write_bytes, parse_args  # noqa: E402
+
+COLUMNS = ["mode", "defender", "attacker", "defender_return_mean", "defender_return_std",
+           "damage_mean", "damage_std", "alarm_rate_mean", "alarm_rate_std", "collapsed_mean"]
+
+
+@dataclass(frozen=True)
+class Args:
+    """The matrix's arguments (defaults in configs/train/evaluate.yaml)."""
+
+    modes: tuple[str, ...] = ("islanded", "grid_connected")
+    defenders: tuple[str, ...] = ("rhpc", "rhpc-no-attention", "traditional", "wmsr", "median")
+    attackers: tuple[str, ...] = ("none", "bias", "ramp", "sinusoid", "exponential", "replay",
+                                  "covert")
+    defender_models: dict[str, str] = field(default_factory=dict)
+    attacker_models: dict[str, str] = field(default_factory=dict)
+    seeds: int = 8
+    seed_start: int = 200_000
+    episode_steps: int = 600
+    out: str = "results/evaluate"
+    phi_max: float = 1.0
+    rate_form: bool = False
+
+
+def cells(args: Args) -> list[Matchup]:
+    """Every (mode, defender, attacker) cell, learned models included."""
+    out = []
+    defenders = [(d, None) for d in args.defenders]
+    defenders += [(f"rhpc-tuned:{k}", v) for k, v in args.defender_models.items()]
+    attackers = [(a, None) for a in args.attackers]
+    attackers += [(f"learned:{k}", v) for k, v in args.attacker_models.items()]
+    for mode in args.modes:
+        for d, d_model in defenders:
+            for a, a_model in attackers:
+                out.append(Matchup(mode, "rhpc-tuned" if d_model else d, a, d_model, a_model))
+    return out
+
+
+def label(m: Matchup, args: Args) -> tuple[str, str]:
+    names = {v: k for k, v in args.defender_models.items()}
+    anames = {v: k for k, v in args.attacker_models.items()}
+    d = f"rhpc-tuned:{names[m.defender_model]}" if m.defender_model else m.defender
+    a = f"learned:{anames[m.attacker_model]}" if m.attacker_model else m.attacker
+    return d, a
+
+
+def run_matrix(args: Args) -> list[dict]:
+    seeds = list(range(args.seed_start, args.seed_start + args.seeds))
+    opts = EnvOptions(phi_max=args.phi_max, rate_form=args.rate_form)
+    rows = []
+    for m in cells(args):
+        start = time.perf_counter()
+        s = summarise(evaluate(m, seeds, opts, episode_steps=args.episode_steps))
+        d, a = label(m, args)
+        rows.append({"mode": m.mode, "defender": d, "attacker": a, **s})
+        print(f"{m.mode:15s} {d:22s} {a:18s} reward {s['defender_return_mean']:9.2f} "
+              f"damage {s['damage_mean']:.4f} alarms {s['alarm_rate_mean']:.4f} "
+              f"({time.perf_counter() - start:.1f} s)", flush=True)
+    return rows
+
+
+def to_csv(rows: list[dict]) -> str:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=COLUMNS, extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def to_markdown(rows: list[dict], args: Args) -> str:
+    lines = [f"# Robustness matrix ({args.seeds} held-out seeds per cell, "
+             f"{args.episode_steps} steps per episode)", "",
+             "Defender episodic reward, mean +- std (higher is better); damage (mean |x - x_twin| "
+             "per step); alarm rate (alarms per compromised link-step while injections act).", ""]
+    for mode in args.modes:
+        sub = [r for r in rows if r["mode"] == mode]
+        attackers = list(dict.fromkeys(r["attacker"] for r in sub))
+        defenders = list(dict.fromkeys(r["defender"] for r in sub))
+        lines += [f"## {mode}", "", "| defender | " + " | ".join(attackers) + " |",
+                  "|---|" + "---|" * len(attackers)]
+        for d in defenders:
+            cell = {r["attacker"]: r for r in sub if r["defender"] == d}
+            lines.append(f"| {d} | " + " | ".join(
+                f"{cell[a]['defender_return_mean']:.1f} +- {cell[a]['defender_return_std']:.1f}"
+                f"<br>dmg {cell[a]['damage_mean']:.4f}, al {cell[a]['alarm_rate_mean']:.3f}"
+                for a in attackers) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def heatmap(rows: list[dict], args: Args) -> bytes:
+    fig, axes = plt.subplots(1, len(args.modes), figsize=(6.5 * len(args.modes), 4.5),
+                             squeeze=False)
+    for ax, mode in zip(axes[0], args.modes, strict=True):
+        sub = [r for r in rows if r["mode"] == mode]
+        attackers = list(dict.fromkeys(r["attacker"] for r in sub))
+        defenders = list(dict.fromkeys(r["defender"] for r in sub))
+        grid = np.array([[next(r["defender_return_mean"] for r in sub
+                               if r["defender"] == d and r["attacker"] == a)
+                          for a in attackers] for d in defenders])
+        im = ax.imshow(grid, cmap="viridis", aspect="auto")
+        ax.set_xticks(range(len(attackers)), attackers, rotation=40, ha="right")
+        ax.set_yticks(range(len(defenders)), defenders)
+        for (i, j), v in np.ndenumerate(grid):
+            ax.text(j, i, f"{v:.0f}", ha="center", va="center", color="w", fontsize=8)
+        ax.set_title(f"{mode}: defender episodic reward")
+        fig.colorbar(im, ax=ax)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(Args, "evaluate", argv, description=__doc__)
+    start = time.perf_counter()
+    rows = run_matrix(args)
+    out = Path(args.out)
+    atomic_write_bytes(out / "matrix.csv", to_csv(rows).encode())
+    atomic_write_bytes(out / "matrix.md", to_markdown(rows, args).encode())
+    atomic_write_bytes(out / "matrix.png", heatmap(rows, args))
+    print(f"wrote {out}/matrix.md, matrix.csv, matrix.png in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
