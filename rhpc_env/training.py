@@ -6,8 +6,8 @@
 * :func:`atomic_write_bytes` / :func:`atomic_save_model`: write to a temporary file in the same
   folder, then ``os.replace`` it into place, so that an interrupted run never leaves a torn file.
 * :class:`ProgressBar` (tqdm) and :class:`AtomicCheckpoint` (every N steps, with ``latest.json``
-  naming the newest checkpoint) as Stable-Baselines3 callbacks; :func:`latest_checkpoint` finds
-  it again for ``--resume``.
+  naming the newest checkpoint, and the ``VecNormalize`` statistics beside it) as
+  Stable-Baselines3 callbacks; :func:`latest_checkpoint` finds it again for ``--resume``.
 """
 
 from __future__ import annotations
@@ -103,6 +103,34 @@ def atomic_save_model(model: Any, path: Path) -> None:
         raise
 
 
+def atomic_save_normalization(venv: Any, model_path: Path) -> None:
+    """Save a ``VecNormalize``'s state for resuming (``<stem>.vecnormalize.pkl``) and its
+    observation statistics for inference (``<stem>.obs_norm.npz``, read by
+    :func:`agents.load_sb3_policy`), both beside ``model_path``, atomically."""
+    import io
+
+    import numpy as np
+
+    from agents.loader import ObsNormalizer, normalizer_path
+
+    fd, tmp = tempfile.mkstemp(dir=model_path.parent, prefix=f".{model_path.stem}.")
+    os.close(fd)
+    try:
+        venv.save(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, vecnormalize_path(model_path))
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    buf = io.BytesIO()
+    np.savez(buf, **ObsNormalizer.from_vec_normalize(venv).to_arrays())
+    atomic_write_bytes(normalizer_path(model_path), buf.getvalue())
+
+
+def vecnormalize_path(model_path: Path) -> Path:
+    return model_path.with_name(f"{model_path.stem}.vecnormalize.pkl")
+
+
 def latest_checkpoint(folder: Path) -> Path | None:
     """The checkpoint ``latest.json`` in ``folder`` names, if it and the file exist."""
     index = folder / "latest.json"
@@ -160,7 +188,11 @@ class AtomicCheckpoint(BaseCallback):
         steps = self.model.num_timesteps
         path = self.folder / f"ckpt_{steps:09d}.zip"
         atomic_save_model(self.model, path)
+        norm = self.model.get_vec_normalize_env()
+        if norm is not None:
+            atomic_save_normalization(norm, path)
         atomic_write_json(self.folder / "latest.json", {"file": path.name, "steps": steps})
         for old in sorted(self.folder.glob("ckpt_*.zip"))[:-self.keep]:
-            old.unlink(missing_ok=True)
+            for extra in old.parent.glob(f"{old.stem}.*"):
+                extra.unlink(missing_ok=True)
         return path

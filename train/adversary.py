@@ -32,7 +32,7 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
 from stable_baselines3 import PPO  # noqa: E402
-from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
+from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize  # noqa: E402
 
 from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
@@ -43,10 +43,12 @@ from rhpc_env.training import (  # noqa: E402
     AtomicCheckpoint,
     ProgressBar,
     atomic_save_model,
+    atomic_save_normalization,
     atomic_write_bytes,
     atomic_write_json,
     latest_checkpoint,
     parse_args,
+    vecnormalize_path,
 )
 
 
@@ -77,6 +79,8 @@ class Args:
     knowledge: str = "links"
     lambda_alarm: float = 0.1
     energy_cost: float = 0.01
+    normalize: bool = True
+    log_std_init: float = -1.0
 
 
 def env_options(args: Args) -> EnvOptions:
@@ -92,19 +96,26 @@ def scenario(args: Args) -> str:
     return GYM_IDS[args.env][0]
 
 
-def make_env(args: Args) -> VecMonitor:
-    """The batched vector env of the attacker's view, env b seeded with seed + b."""
+def make_env(args: Args, resume_from: Path | None = None) -> VecEnv:
+    """The batched vector env of the attacker's view, env b seeded with seed + b, behind
+    ``VecNormalize`` (observations and rewards; its statistics restored when resuming)."""
     opts = dataclasses.asdict(env_options(args))
     env = RHPCVecEnv(args.num_envs, scenario(args), role="attacker", infos="minimal", **opts)
     env.seed(args.seed)
-    return VecMonitor(env)
+    env = VecMonitor(env)
+    if not args.normalize:
+        return env
+    saved = vecnormalize_path(resume_from) if resume_from is not None else None
+    if saved is not None and saved.is_file():
+        return VecNormalize.load(str(saved), env)
+    return VecNormalize(env, norm_obs=True, norm_reward=True, gamma=args.gamma)
 
 
 def train(args: Args, out: Path) -> tuple[PPO, float]:
     """Train (or resume) PPO; returns the model and the wall time of this call's training."""
-    env = make_env(args)
     ckpt_dir = out / "checkpoints"
     resume_from = latest_checkpoint(ckpt_dir) if args.resume else None
+    env = make_env(args, resume_from)
     if resume_from is not None:
         model = PPO.load(resume_from, env=env, device="cpu", tensorboard_log=str(out / "tb"))
         print(f"resuming from {resume_from} at step {model.num_timesteps}")
@@ -115,7 +126,8 @@ def train(args: Args, out: Path) -> tuple[PPO, float]:
             "MlpPolicy", env, n_steps=args.n_steps, batch_size=args.batch_size,
             n_epochs=args.n_epochs, learning_rate=args.learning_rate, gamma=args.gamma,
             gae_lambda=args.gae_lambda, ent_coef=args.ent_coef, seed=args.seed, device="cpu",
-            policy_kwargs={"net_arch": list(args.net_arch)}, tensorboard_log=str(out / "tb"),
+            policy_kwargs={"net_arch": list(args.net_arch), "log_std_init": args.log_std_init},
+            tensorboard_log=str(out / "tb"),
             verbose=0,
         )
     remaining = args.total_timesteps - model.num_timesteps
@@ -127,7 +139,6 @@ def train(args: Args, out: Path) -> tuple[PPO, float]:
             callback=[ProgressBar(args.total_timesteps, "attacker"),
                       AtomicCheckpoint(ckpt_dir, args.checkpoint_every)],
         )
-    env.close()
     return model, time.perf_counter() - start
 
 
@@ -185,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     model, train_s = train(args, out)
     model_path = out / "model.zip"
     atomic_save_model(model, model_path)
+    if model.get_vec_normalize_env() is not None:
+        atomic_save_normalization(model.get_vec_normalize_env(), model_path)
     rep = report(args, model_path)
     rep.update(train_seconds=train_s, total_seconds=time.perf_counter() - start,
                total_timesteps=int(model.num_timesteps), args=dataclasses.asdict(args))

@@ -19,8 +19,10 @@ threads: 2                     # torch threads
 out: runs/adversary            # model, checkpoints, tensorboard logs, report
 resume: false                  # continue from out/checkpoints/latest.json
 # env options (rhpc_env.envs.core.EnvOptions)
-phi_max: 1.0                   # injection scale, x units (a fraction of the sender's base)
-rate_form: false
+phi_max: 0.02                  # injection scale (x units); with rate_form the increment per step
+rate_form: true
 knowledge: links               # the attacker sees its links only
 lambda_alarm: 0.1              # reward penalty per alarm on its links
 energy_cost: 0.01
+normalize: true                # VecNormalize observations and rewards (statistics saved)
+log_std_init: -1.0             # initial log std of the Gaussian policy
