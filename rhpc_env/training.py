@@ -3,8 +3,9 @@
 * :func:`parse_args`: a frozen dataclass of arguments whose defaults come from a YAML file in
   ``configs/train/`` (``--config`` picks another), every field a ``--flag`` (``--help`` lists
   them with their defaults); unknown YAML keys or wrong types are a :class:`ConfigError`.
-* :func:`atomic_write_bytes` / :func:`atomic_save_model`: write to a temporary file in the same
-  folder, then ``os.replace`` it into place, so that an interrupted run never leaves a torn file.
+* :func:`atomic_save_model` / :func:`atomic_save_normalization` (and :mod:`rhpc_env.atomic`'s
+  writers, re-exported): a temporary file in the same folder, then ``os.replace``, so that an
+  interrupted run never leaves a torn file.
 * :class:`ProgressBar` (tqdm) and :class:`AtomicCheckpoint` (every N steps, with ``latest.json``
   naming the newest checkpoint, and the ``VecNormalize`` statistics beside it) as
   Stable-Baselines3 callbacks; :func:`latest_checkpoint` finds it again for ``--resume``.
@@ -15,14 +16,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import tempfile
 import typing
 from pathlib import Path
 from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
 
+from rhpc_env.atomic import atomic_save, atomic_write_bytes, atomic_write_json
 from rhpc_env.config import ConfigError, build_dataclass, read_yaml, resolve_path
 
 
@@ -71,60 +71,27 @@ def _scalar(tp: Any) -> Any:
     return str
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, default=float) + "\n").encode())
-
-
 def atomic_save_model(model: Any, path: Path) -> None:
     """``model.save`` to ``path`` (a .zip) atomically."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".zip")
-    os.close(fd)
-    try:
-        model.save(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_save(path, model.save, suffix=".zip")
 
 
 def atomic_save_normalization(venv: Any, model_path: Path) -> None:
     """Save a ``VecNormalize``'s state for resuming (``<stem>.vecnormalize.pkl``) and its
     observation statistics for inference (``<stem>.obs_norm.npz``, read by
     :func:`agents.load_sb3_policy`), both beside ``model_path``, atomically."""
-    import io
-
     import numpy as np
 
     from agents.loader import ObsNormalizer, normalizer_path
 
-    fd, tmp = tempfile.mkstemp(dir=model_path.parent, prefix=f".{model_path.stem}.")
-    os.close(fd)
-    try:
-        venv.save(tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, vecnormalize_path(model_path))
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    buf = io.BytesIO()
-    np.savez(buf, **ObsNormalizer.from_vec_normalize(venv).to_arrays())
-    atomic_write_bytes(normalizer_path(model_path), buf.getvalue())
+    atomic_save(vecnormalize_path(model_path), venv.save)
+    arrays = ObsNormalizer.from_vec_normalize(venv).to_arrays()
+
+    def write_npz(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+    atomic_save(normalizer_path(model_path), write_npz)
 
 
 def vecnormalize_path(model_path: Path) -> Path:
@@ -196,3 +163,10 @@ class AtomicCheckpoint(BaseCallback):
             for extra in old.parent.glob(f"{old.stem}.*"):
                 extra.unlink(missing_ok=True)
         return path
+
+
+__all__ = [
+    "AtomicCheckpoint", "ProgressBar", "atomic_save_model", "atomic_save_normalization",
+    "atomic_write_bytes", "atomic_write_json", "latest_checkpoint", "parse_args",
+    "vecnormalize_path",
+]

@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -33,6 +31,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rhpc_env import studies  # noqa: E402
+from rhpc_env.atomic import atomic_save, atomic_write_bytes  # noqa: E402
 
 MODES = ("grid_connected", "islanded")
 PROTOCOLS = ("rhpc", "traditional")
@@ -70,24 +69,8 @@ CLAIMS = [
 OVERSHOOT_RATIO_PAPER = 3.8
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to a temporary file beside ``path``, then rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_figure(fig: plt.Figure, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
+    atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight"))
     plt.close(fig)
 
 
@@ -208,8 +191,8 @@ def main(argv: list[str] | None = None) -> int:
                          "paper": {"rhpc": None, "traditional": None},
                          "ours_rhpc": float(np.mean(rates["rhpc"][kind])),
                          "ours_traditional": float(np.mean(rates["traditional"][kind]))})
-    atomic_write(args.out / "claims.json", json.dumps(rows, indent=2).encode())
-    atomic_write(args.out / "claims.md", claims_markdown(rows, len(seeds)).encode())
+    atomic_write_bytes(args.out / "claims.json", json.dumps(rows, indent=2).encode())
+    atomic_write_bytes(args.out / "claims.md", claims_markdown(rows, len(seeds)).encode())
     print(claims_markdown(rows, len(seeds)))
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0
