@@ -148,13 +148,15 @@ def evaluate(
 
 
 def summarise(result: dict[str, np.ndarray]) -> dict[str, float]:
-    """Mean and standard deviation over seeds of every metric (NaN ignored)."""
+    """Mean, standard deviation and median over seeds of every metric (NaN ignored)."""
     out: dict[str, float] = {}
     for key, values in result.items():
         v = np.asarray(values, dtype=float)
         finite = v[np.isfinite(v)]
-        out[f"{key}_mean"] = float(finite.mean()) if finite.size else float("nan")
-        out[f"{key}_std"] = float(finite.std()) if finite.size else float("nan")
+        some = finite.size > 0
+        out[f"{key}_mean"] = float(finite.mean()) if some else float("nan")
+        out[f"{key}_std"] = float(finite.std()) if some else float("nan")
+        out[f"{key}_median"] = float(np.median(finite)) if some else float("nan")
     return out
 
 

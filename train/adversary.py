@@ -58,12 +58,12 @@ class Args:
 
     env: str = "RHPC-Islanded-v0"
     num_envs: int = 16
-    total_timesteps: int = 400_000
+    total_timesteps: int = 1_000_000
     n_steps: int = 256
     batch_size: int = 1024
     n_epochs: int = 5
     learning_rate: float = 3e-4
-    gamma: float = 0.99
+    gamma: float = 0.995
     gae_lambda: float = 0.95
     ent_coef: float = 0.0
     net_arch: tuple[int, ...] = (64, 64)
@@ -74,11 +74,11 @@ class Args:
     threads: int = 2
     out: str = "runs/adversary"
     resume: bool = False
-    phi_max: float = 1.0
-    rate_form: bool = False
-    knowledge: str = "links"
-    lambda_alarm: float = 0.1
-    energy_cost: float = 0.01
+    phi_max: float = 0.02
+    rate_form: bool = True
+    knowledge: str = "full"
+    lambda_alarm: float = 0.02
+    energy_cost: float = 0.0
     normalize: bool = True
     log_std_init: float = -1.0
 
@@ -169,14 +169,16 @@ def report_markdown(rep: dict, args: Args, seconds: float) -> str:
         f"{seconds:.0f} s. Evaluation: {len(rep['seeds'])} held-out seeds "
         f"({rep['seeds'][0]}..{rep['seeds'][-1]}), one 6 s episode each, RHPC defender.",
         "",
-        "| attacker | damage (mean per step) | alarm rate | time to detect (s) | attacker return |",
-        "|---|---|---|---|---|",
+        "| attacker | damage (mean per step) | damage, median seed | alarm rate | "
+        "time to detect (s) | attacker return |",
+        "|---|---|---|---|---|---|",
     ]
     for name, r in rep["attackers"].items():
         mark = " (strongest scripted)" if name == rep["strongest_scripted"] else ""
         lines.append(
             f"| {name}{mark} | {r['damage_mean']:.4f} +- {r['damage_std']:.4f} | "
-            f"{r['alarm_rate_mean']:.4f} | {r['time_to_detect_s_mean']:.3f} | "
+            f"{r['damage_median']:.4f} | {r['alarm_rate_mean']:.4f} | "
+            f"{r['time_to_detect_s_mean']:.3f} | "
             f"{r['attacker_return_mean']:.2f} |")
     verdict = "is" if rep["stealthy"] else "is NOT"
     lines += ["", f"The learned attacker {verdict} stealthy: more damage than the strongest "
