@@ -25,6 +25,7 @@ from ``configs/attacks`` or a trained attacker model (a path to an SB3 ``.zip``)
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from rhpc_env.atomic import atomic_write_json
 from rhpc_env.config import ScenarioConfig, load_config
 from rhpc_env.envs.core import EnvOptions, RHPCCore
 
@@ -89,17 +91,46 @@ def _policy(core: RHPCCore, role: str, name: str, model: str | None) -> Policy:
     return ScriptedAttackPolicy(core, name)
 
 
+def options_path(model_path: str | Path) -> Path:
+    """Where a trained model's env options live: ``<stem>.env.json`` beside the zip."""
+    path = Path(model_path)
+    return path.with_name(f"{path.stem}.env.json")
+
+
+def save_options(model_path: str | Path, options: EnvOptions) -> None:
+    """Record the env options a model was trained with (its observation and action spaces)."""
+    atomic_write_json(options_path(model_path), dataclasses.asdict(options))
+
+
+def model_options(options: EnvOptions, *model_paths: str | None) -> EnvOptions:
+    """``options`` updated with the recorded env options of the given models (attacker's
+    options for its role, the defender's for its): a model acts in the spaces it learned."""
+    keys = {"attacker": ("phi_max", "rate_form", "knowledge", "lambda_alarm", "energy_cost"),
+            "defender": ("sigma_max", "sigma_per_node", "false_alarm_cost")}
+    changes: dict[str, Any] = {}
+    for role, path in zip(("attacker", "defender"), model_paths, strict=True):
+        if path is not None and options_path(path).is_file():
+            saved = json.loads(options_path(path).read_text())
+            changes.update({k: saved[k] for k in keys[role] if k in saved})
+    return dataclasses.replace(options, **changes)
+
+
 def evaluate(
     matchup: Matchup,
     seeds: Sequence[int],
     options: EnvOptions | None = None,
     episode_steps: int | None = None,
 ) -> dict[str, np.ndarray]:
-    """Run ``matchup`` once per seed (one batch) and return the per-seed metrics (module doc)."""
+    """Run ``matchup`` once per seed (one batch) and return the per-seed metrics (module doc).
+
+    A trained model's recorded env options (:func:`save_options`) override ``options`` for its
+    role, so that it sees the observations and acts in the action space it was trained on.
+    """
     cfg = defender_config(matchup.mode, matchup.defender)
     if episode_steps is not None:
         cfg = cfg.replace(episode_steps=int(episode_steps))
-    opts = dataclasses.replace(options or EnvOptions(), twin=True)
+    opts = model_options(options or EnvOptions(), matchup.attacker_model, matchup.defender_model)
+    opts = dataclasses.replace(opts, twin=True)
     core = RHPCCore(cfg, len(seeds), learners=("attacker", "defender"), options=opts)
     attacker = _policy(core, "attacker", matchup.attacker, matchup.attacker_model)
     defender = _policy(core, "defender", matchup.defender, matchup.defender_model)

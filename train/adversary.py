@@ -38,7 +38,7 @@ from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.envs.registration import GYM_IDS  # noqa: E402
 from rhpc_env.envs.vector import RHPCVecEnv  # noqa: E402
-from rhpc_env.evaluation import Matchup, evaluate, summarise  # noqa: E402
+from rhpc_env.evaluation import Matchup, evaluate, save_options, summarise  # noqa: E402
 from rhpc_env.training import (  # noqa: E402
     AtomicCheckpoint,
     ProgressBar,
@@ -200,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     atomic_save_model(model, model_path)
     if model.get_vec_normalize_env() is not None:
         atomic_save_normalization(model.get_vec_normalize_env(), model_path)
+    save_options(model_path, env_options(args))
     rep = report(args, model_path)
     rep.update(train_seconds=train_s, total_seconds=time.perf_counter() - start,
                total_timesteps=int(model.num_timesteps), args=dataclasses.asdict(args))

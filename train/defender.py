@@ -38,7 +38,7 @@ from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.envs.opponent import OpponentVecEnv  # noqa: E402
 from rhpc_env.envs.registration import GYM_IDS  # noqa: E402
-from rhpc_env.evaluation import Matchup, evaluate, summarise  # noqa: E402
+from rhpc_env.evaluation import Matchup, evaluate, save_options, summarise  # noqa: E402
 from rhpc_env.training import (  # noqa: E402
     ProgressBar,
     atomic_save_model,
@@ -54,8 +54,8 @@ class Args:
 
     env: str = "RHPC-Islanded-Defender-v0"
     rounds: int = 2
-    defender_steps: int = 60_000
-    attacker_steps: int = 40_000
+    defender_steps: int = 150_000
+    attacker_steps: int = 50_000
     num_envs: int = 16
     n_steps: int = 128
     batch_size: int = 1024
@@ -181,6 +181,8 @@ def main(argv: list[str] | None = None) -> int:
                          seed + 500, out, f"round {r + 1} attacker")
         atomic_save_model(defender, d_path)
         atomic_save_model(attacker, a_path)
+        save_options(d_path, env_options(args))
+        save_options(a_path, env_options(args))
         atomic_write_json(state_path, {"rounds_done": r + 1,
                                        "defender_steps": int(defender.num_timesteps),
                                        "attacker_steps": int(attacker.num_timesteps)})

@@ -2,8 +2,8 @@
 # (defender and attacker trained in turn, each against the other frozen).
 env: RHPC-Islanded-Defender-v0   # or RHPC-GridConnected-Defender-v0
 rounds: 2                        # defender phase + attacker phase per round
-defender_steps: 60000            # env steps per defender phase
-attacker_steps: 40000            # env steps per attacker phase
+defender_steps: 150000           # env steps per defender phase
+attacker_steps: 50000            # env steps per attacker phase
 num_envs: 16
 n_steps: 128
 batch_size: 1024
