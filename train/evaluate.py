@@ -141,6 +141,7 @@ def heatmap(rows: list[dict], args: Args) -> bytes:
             ax.text(j, i, f"{v:.0f}", ha="center", va="center", color="w", fontsize=8)
         ax.set_title(f"{mode}: defender episodic reward")
         fig.colorbar(im, ax=ax)
+    fig.subplots_adjust(wspace=0.55)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
     plt.close(fig)
