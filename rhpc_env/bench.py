@@ -1,4 +1,5 @@
-"""Benchmarks measured side by side in one run: ``python -m rhpc_env.bench powerflow [--json]``.
+"""Benchmarks: ``python -m rhpc_env.bench powerflow [--json]`` and ``python -m rhpc_env.bench core
+[--json]``.
 
 ``powerflow``: two sets of 1,000 operating points per mode, each solved by ``pandapower.runpp``
 (the reference, with numba as installed beside it) and by our Z-bus solver:
@@ -11,11 +12,19 @@
 Prints a table, or with ``--json`` one JSON object with ``speedup_b1``, ``speedup_b256`` (each
 the worse of the two modes), ``max_dv_pu`` and ``max_dp_mw`` (accuracy against runpp over all
 points, both modes) and the per-mode figures under ``modes``. BLAS runs on one thread.
+
+``core``: microseconds per ``sim.step`` of the simulator core (islanded, the scripted exponential
+attack active from step 0, an external injection (B, N, N, 2) and per-member sigma (B, 3) as the
+env passes them) at B = 2 (the PettingZoo env and its attack-free twin) and B = 512 (256 vector
+envs and their twins), with the hold and the LSTM predictor, on one BLAS thread: the median over
+consecutive steps after a warm-up (which also compiles the kernels). ``--json`` prints
+``{"hold": {"b2_us": ..., "b512_us": ..., "b512_us_per_row": ...}, "lstm": {...}}``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 import warnings
@@ -23,6 +32,7 @@ import warnings
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from rhpc_env import sim
 from rhpc_env.config import ScenarioConfig, load_config
 from rhpc_env.grid.network import make_net
 from rhpc_env.grid.powerflow import PowerFlowResult, build_feeder, solve
@@ -188,6 +198,53 @@ def _print_powerflow(summary: dict, n_points: int) -> None:
           f"speedup_b256 = {summary['speedup_b256']:.0f} (target >= 1000)")
 
 
+CORE_BATCHES = {2: 400, 512: 40}  # batch size: timed steps
+
+
+def _time_core(params: sim.SimParams, batch: int, steps: int, warmup: int = 10) -> float:
+    """Median seconds of one ``sim.step`` over ``steps`` consecutive steps of a fresh batch."""
+    rng = np.random.default_rng(0)
+    n = params.n
+    state = sim.reset(params, sim.rngs_from_seeds(range(batch)))
+    injection = rng.normal(0.0, 0.01, size=(batch, n, n, 2))
+    sigma = np.tile(params.sigma, (batch, 1))
+    seconds = np.empty(steps)
+    for i in range(-warmup, steps):
+        start = time.perf_counter()
+        state, _ = sim.step(params, state, injection=injection, sigma=sigma)
+        if i >= 0:
+            seconds[i] = time.perf_counter() - start
+    return float(np.median(seconds))
+
+
+def bench_core(repeats: int = 3) -> dict:
+    """Core-step microseconds at every batch of ``CORE_BATCHES``, hold and LSTM (best of the
+    ``repeats`` medians: the machine may be shared)."""
+    cfg = load_config("islanded")
+    cfg = dataclasses.replace(
+        cfg, fdi=dataclasses.replace(cfg.fdi, attack="exponential", start_s=0.0))
+    out = {}
+    for pred in ("hold", "lstm"):
+        params = sim.make_params(cfg, predictor=pred)
+        row = {}
+        for batch, steps in CORE_BATCHES.items():
+            best = min(_time_core(params, batch, steps) for _ in range(repeats))
+            row[f"b{batch}_us"] = best * 1e6
+        row["b512_us_per_row"] = row["b512_us"] / 512
+        out[pred] = row
+    return out
+
+
+def _print_core(rows: dict) -> None:
+    print("sim.step on islanded, scripted exponential attack + external injection + sigma, "
+          "1 BLAS thread; median per step")
+    print(f"{'predictor':<11}{'B=2':>12}{'B=512':>12}{'per row':>12}")
+    for pred, r in rows.items():
+        print(f"{pred:<11}{r['b2_us']:>9.1f} us{r['b512_us'] / 1e3:>9.2f} ms"
+              f"{r['b512_us_per_row']:>9.2f} us")
+    print("targets: B=2 <= ~80 us, B=512 <= ~4 ms (8 us per row)")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m rhpc_env.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -196,6 +253,9 @@ def main(argv: list[str] | None = None) -> None:
     pf.add_argument("--points", type=int, default=1000, help="operating points per mode")
     pf.add_argument("--seed", type=int, default=0)
     pf.add_argument("--json", action="store_true", help="print one JSON object")
+    core = sub.add_parser("core", help="microseconds per simulator core step (B = 2, 512)")
+    core.add_argument("--repeats", type=int, default=3, help="best of this many medians")
+    core.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message=".*numba.*")
     threadpool_limits(1)  # one core, as the targets are stated; no BLAS thread contention
@@ -205,6 +265,12 @@ def main(argv: list[str] | None = None) -> None:
             print(json.dumps(summary))
         else:
             _print_powerflow(summary, args.points)
+    elif args.which == "core":
+        rows = bench_core(args.repeats)
+        if args.json:
+            print(json.dumps(rows))
+        else:
+            _print_core(rows)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,13 @@ One step k -> k + 1 (``../shared/DESIGN.md`` sections 2-4, the paper's Algorithm
 All randomness of an episode (load fluctuation, delays, losses, compromised links, attack draws)
 is drawn at reset from the member's own generator, so a member's trajectory does not depend on
 the rest of the batch. A member whose power flow fails is frozen (``alive`` False) and reported.
+
+Performance: a step is a dozen compiled kernels (numba, ``cache=True``), one per stage and each
+looping over (member, receiver, sender): the channel (:func:`_deliver`, :func:`_receive`, one
+call when there is no scripted attack), the predictor, attention (with its softmax), detectors,
+protocol, outputs, power flow and the bookkeeping of step 5 (:func:`_advance`, which also runs
+the reference update and the activation flags). Per-call numpy overhead, not arithmetic, was
+the cost at small batches (``python -m rhpc_env.bench core``).
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
+import numba
 import numpy as np
 
 from rhpc_env.config import ScenarioConfig
@@ -39,7 +47,10 @@ from rhpc_env.control.predictor import Predictor, make_predictor
 from rhpc_env.control.protocols import (
     ProtocolParams,
     activation,
+    activation_row,
+    pinned_count,
     protocol_params,
+    reference_row,
     reference_update,
 )
 from rhpc_env.control.protocols import step as protocol_step
@@ -288,25 +299,219 @@ def _spread_rows(small, mask: np.ndarray):
     return replace(small, **out)
 
 
+@numba.njit(cache=True)
+def _spread_load(total, bb, base_p, share_p, base_q, share_q, p_load,
+                 q_load):  # pragma: no cover (compiled)
+    """Row bb of the bus loads: the forecast plus the total fluctuation (B, 2) spread by share."""
+    for j in range(base_p.shape[0]):
+        p_load[bb, j] = base_p[j] + total[bb, 0] * share_p[j]
+        q_load[bb, j] = base_q[j] + total[bb, 1] * share_q[j]
+
+
+@numba.njit(cache=True)
+def _load_kernel(total, base_p, share_p, base_q, share_q):  # pragma: no cover (compiled)
+    b, n_bus = total.shape[0], base_p.shape[0]
+    p_load = np.empty((b, n_bus))
+    q_load = np.empty((b, n_bus))
+    for bb in range(b):
+        _spread_load(total, bb, base_p, share_p, base_q, share_q, p_load, q_load)
+    return p_load, q_load
+
+
 def _power_flow(
     params: SimParams, total: np.ndarray, p_set: np.ndarray, q_set: np.ndarray,
     v_start: np.ndarray | None,
 ) -> PowerFlowResult:
     """Power flow at the total fluctuation ``total`` (B, 2) spread over the load buses."""
     feeder = params.feeder
-    p_load = feeder.base_p_load_mw + total[:, :1] * params.load_share_p
-    q_load = feeder.base_q_load_mvar + total[:, 1:] * params.load_share_q
+    p_load, q_load = _load_kernel(np.ascontiguousarray(total, dtype=float),
+                                  feeder.base_p_load_mw, params.load_share_p,
+                                  feeder.base_q_load_mvar, params.load_share_q)
     return solve(feeder, p_load, q_load, p_set, q_set, v_start)
+
+
+@numba.njit(cache=True)
+def _increment_row(p_dg, q_dg, p_pcc, q_pcc, bb, p_base, q_base, plan_p, plan_q, pcc_usable,
+                   pcc_base, x, x_pcc):  # pragma: no cover (compiled)
+    """Row bb of x (B, N, 2) = (output - base) / |base| and of x_pcc (B, 2)."""
+    for i in range(p_dg.shape[1]):
+        x[bb, i, 0] = (p_dg[bb, i] - p_base[i]) / abs(p_base[i])
+        x[bb, i, 1] = (q_dg[bb, i] - q_base[i]) / abs(q_base[i])
+    dev = (p_pcc[bb] - plan_p, q_pcc[bb] - plan_q)
+    for m in range(2):
+        x_pcc[bb, m] = dev[m] / max(pcc_base[m], 1e-12) if pcc_usable[m] else 0.0
+
+
+@numba.njit(cache=True)
+def _increments_kernel(p_dg, q_dg, p_pcc, q_pcc, p_base, q_base, plan_p, plan_q, pcc_usable,
+                       pcc_base):  # pragma: no cover (compiled)
+    b, n = p_dg.shape
+    x = np.empty((b, n, 2))
+    x_pcc = np.empty((b, 2))
+    for bb in range(b):
+        _increment_row(p_dg, q_dg, p_pcc, q_pcc, bb, p_base, q_base, plan_p, plan_q, pcc_usable,
+                       pcc_base, x, x_pcc)
+    return x, x_pcc
+
+
+@numba.njit(cache=True)
+def _advance(k, alive, converged, p_dg, q_dg, p_pcc, q_pcc, v_next, p_base, q_base, plan_p,
+             plan_q, pcc_usable, pcc_base, x, s, s_next, ref, x_pcc, a_pcc, pinned, v, activate,
+             lo, hi, tol, is_gfm):  # pragma: no cover (compiled)
+    """Steps 4-5's bookkeeping: the SCADA reference ref(k+1) (eq. ref_update, from x(k)), the
+    activation flags of s(k+1), k + 1, and where the member's power flow converged (and all
+    before did) the measured x(k+1), x_pcc and voltages and the new s and ref; elsewhere the old
+    ones. Also returns |N0| (the reference needs a pinned GFM)."""
+    b = k.shape[0]
+    ok = np.empty(b, dtype=np.bool_)
+    act = np.ones(s_next.shape)
+    ref_next = np.empty((b, 2))
+    out = (x.copy(), s.copy(), ref.copy(), x_pcc.copy(), v.copy())
+    for bb in range(b):
+        reference_row(x, x_pcc, a_pcc, pinned, bb, ref_next)
+        if activate:
+            activation_row(s_next, bb, lo, hi, tol, is_gfm, act)
+        ok[bb] = converged[bb] and alive[bb]
+        if ok[bb]:
+            _increment_row(p_dg, q_dg, p_pcc, q_pcc, bb, p_base, q_base, plan_p, plan_q,
+                           pcc_usable, pcc_base, out[0], out[3])
+            out[1][bb] = s_next[bb]
+            out[2][bb] = ref_next[bb]
+            out[4][bb] = v_next[bb]
+    return (k + 1, ok) + out + (act, pinned_count(pinned))
 
 
 def _increments(params: SimParams, grid: PowerFlowResult) -> tuple[np.ndarray, np.ndarray]:
     """Measured x (B, N, 2) = (output - base) / |base|, and the PCC's x_pcc (B, 2)."""
-    x = np.stack([(grid.p_dg_mw - params.p_base) / np.abs(params.p_base),
-                  (grid.q_dg_mvar - params.q_base) / np.abs(params.q_base)], axis=-1)
     plan = params.dispatch
-    dev = np.stack([grid.p_pcc_mw - plan.p_pcc_mw, grid.q_pcc_mvar - plan.q_pcc_mvar], axis=-1)
-    x_pcc = np.where(params.pcc_usable, dev / np.maximum(params.pcc_base, 1e-12), 0.0)
-    return x, x_pcc
+    return _increments_kernel(grid.p_dg_mw, grid.q_dg_mvar, grid.p_pcc_mw, grid.q_pcc_mvar,
+                              params.p_base, params.q_base, float(plan.p_pcc_mw),
+                              float(plan.q_pcc_mvar), params.pcc_usable, params.pcc_base)
+
+
+@numba.njit(cache=True)
+def _deliver(k, x, act, sent, sent_act, delays, lost, pcc_lost, load_path, stamp, adj,
+             compromised, attacked, pcc_usable, n_steps, base_p, share_p, base_q,
+             share_q):  # pragma: no cover (compiled)
+    """Steps 1-2 of the channel: broadcast x(k) into the ring, deliver on each link the packet
+    sent at k - tau unless lost. Returns the new rings, the delivered true values and flags
+    (B, N, N, 2), fresh (a packet newer than the one held arrived) and its send step (B, N, N),
+    the attack's targets (compromised links of attacked members), the PCC flag A_pcc (B,) and
+    the next step's bus loads (B, n_bus) P and Q. Past the horizon the last draws repeat."""
+    d1, b, n = sent.shape[0], sent.shape[1], sent.shape[2]
+    new_sent = sent.copy()
+    new_act = sent_act.copy()
+    value = np.empty((b, n, n, 2))
+    flags = np.empty((b, n, n, 2))
+    fresh = np.empty((b, n, n), dtype=np.bool_)
+    sent_at = np.empty((b, n, n), dtype=np.int64)
+    target = np.empty((b, n, n), dtype=np.bool_)
+    a_pcc = np.empty(b)
+    total = np.empty((b, 2))
+    p_load = np.empty((b, base_p.shape[0]))
+    q_load = np.empty((b, base_p.shape[0]))
+    for bb in range(b):
+        kb = k[bb]
+        t = min(kb, n_steps - 1)
+        here = kb % d1
+        for j in range(n):
+            for m in range(2):
+                new_sent[here, bb, j, m] = x[bb, j, m]
+                new_act[here, bb, j, m] = act[bb, j, m]
+        for i in range(n):
+            for j in range(n):
+                tau = min(delays[bb, t, i, j], kb)
+                at = kb - tau
+                slot = here - tau if tau <= here else (here - tau + d1 if tau < d1 else at % d1)
+                for m in range(2):
+                    value[bb, i, j, m] = new_sent[slot, bb, j, m]
+                    flags[bb, i, j, m] = new_act[slot, bb, j, m]
+                fresh[bb, i, j] = adj[i, j] and not lost[bb, t, i, j] and at > stamp[bb, i, j]
+                sent_at[bb, i, j] = at
+                target[bb, i, j] = compromised[bb, i, j] and attacked[bb]
+        a_pcc[bb] = 1.0 if pcc_usable and not pcc_lost[bb, t] else 0.0
+        for m in range(2):
+            total[bb, m] = load_path[bb, min(kb + 1, n_steps), m]
+        _spread_load(total, bb, base_p, share_p, base_q, share_q, p_load, q_load)
+    return new_sent, new_act, value, flags, fresh, sent_at, target, a_pcc, p_load, q_load
+
+
+@numba.njit(cache=True)
+def _receive(value, flags, fresh, sent_at, target, scripted, injection, held, held_act, stamp,
+             predicted, adj):  # pragma: no cover (compiled)
+    """Steps 2-3: false data phi (the scripted and the external injection on targeted links,
+    on fresh packets only) is added to the delivered values; fresh packets replace the held ones;
+    the value used is the received one where fresh, else the predictor's estimate (0 off adj);
+    the residual received - predicted where fresh, else 0. ``scripted`` / ``injection`` of size
+    0 stand for none."""
+    b, n = fresh.shape[0], fresh.shape[1]
+    has_scripted, has_injection = scripted.size > 0, injection.size > 0
+    phi = np.empty((b, n, n, 2))
+    new_held = np.empty((b, n, n, 2))
+    new_flags = np.empty((b, n, n, 2))
+    new_stamp = np.empty((b, n, n), dtype=np.int64)
+    used = np.empty((b, n, n, 2))
+    residual = np.empty((b, n, n, 2))
+    for bb in range(b):
+        for i in range(n):
+            for j in range(n):
+                f = fresh[bb, i, j]
+                new_stamp[bb, i, j] = sent_at[bb, i, j] if f else stamp[bb, i, j]
+                for m in range(2):
+                    p = 0.0
+                    if has_scripted:
+                        p = p + scripted[bb, i, j, m]
+                    if has_injection:
+                        p = p + (injection[bb, i, j, m] if target[bb, i, j] else 0.0)
+                    p = p if f else 0.0
+                    received = value[bb, i, j, m] + p
+                    estimate = predicted[bb, i, j, m]
+                    phi[bb, i, j, m] = p
+                    new_held[bb, i, j, m] = received if f else held[bb, i, j, m]
+                    new_flags[bb, i, j, m] = flags[bb, i, j, m] if f else held_act[bb, i, j, m]
+                    used[bb, i, j, m] = (received if f else estimate) if adj[i, j] else 0.0
+                    residual[bb, i, j, m] = received - estimate if f else 0.0
+    return phi, new_held, new_flags, new_stamp, used, residual
+
+
+@numba.njit(cache=True)
+def _outputs_kernel(s_next, p_base, q_base, p_lim, q_lim, p_prev, q_prev, alpha,
+                    is_gfm):  # pragma: no cover (compiled)
+    """DG injections (MW, MVAr) from s(k+1): clipped to the limits, GFLs lagged by alpha."""
+    b, n = p_prev.shape
+    p_cmd = np.empty((b, n))
+    q_cmd = np.empty((b, n))
+    for bb in range(b):
+        for i in range(n):
+            p = p_base[i] + s_next[bb, i, 0] * abs(p_base[i])
+            q = q_base[i] + s_next[bb, i, 1] * abs(q_base[i])
+            p = min(max(p, p_lim[i, 0]), p_lim[i, 1]) if p == p else p  # np.clip keeps NaN
+            q = min(max(q, q_lim[i, 0]), q_lim[i, 1]) if q == q else q
+            if alpha >= 0 and not is_gfm[i]:
+                p = p_prev[bb, i] + alpha * (p - p_prev[bb, i])
+                q = q_prev[bb, i] + alpha * (q - q_prev[bb, i])
+            p_cmd[bb, i] = p
+            q_cmd[bb, i] = q
+    return p_cmd, q_cmd
+
+
+@numba.njit(cache=True)
+def _channel(k, x, act, sent, sent_act, delays, lost, pcc_lost, load_path, stamp, adj,
+             compromised, attacked, pcc_usable, n_steps, base_p, share_p, base_q, share_q,
+             injection, held, held_act, predicted):  # pragma: no cover (compiled)
+    """:func:`_deliver` and :func:`_receive` in one call, for the runs without a scripted
+    attack (nothing needs the delivered values in between)."""
+    sent, sent_act, value, flags, fresh, sent_at, target, a_pcc, p_load, q_load = _deliver(
+        k, x, act, sent, sent_act, delays, lost, pcc_lost, load_path, stamp, adj, compromised,
+        attacked, pcc_usable, n_steps, base_p, share_p, base_q, share_q)
+    phi, held, held_act, stamp, used, residual = _receive(
+        value, flags, fresh, sent_at, target, _NONE4, injection, held, held_act, stamp,
+        predicted, adj)
+    return (sent, sent_act, fresh, a_pcc, p_load, q_load, phi, held, held_act, stamp, used,
+            residual)
+
+
+_NONE4 = np.zeros((0, 0, 0, 0))
 
 
 def step(
@@ -321,80 +526,69 @@ def step(
     compromised links of attacked members (on top of the scripted attack, if any). ``sigma``:
     attention sensitivities, (3,), (B, 3) or (B, N, 3) (default: the config's).
     """
-    cfg, adj = params.cfg, params.graph.adj
-    k, batch = state.k, state.batch
-    d1 = params.max_delay + 1
-    rows = np.arange(batch)
-    t_idx = np.minimum(k, params.n_steps - 1)  # past the horizon the last draws repeat
+    cfg, adj, feeder = params.cfg, params.graph.adj, params.feeder
+    k = state.k
+    if injection is None:
+        injection = _NONE4
+    else:
+        injection = np.ascontiguousarray(injection, dtype=float)
+        if injection.shape != state.held.shape:
+            injection = np.ascontiguousarray(np.broadcast_to(injection, state.held.shape))
+    predicted = params.predictor.predict(state.predictor)  # read-only, kept as such in StepInfo
+    estimate = np.ascontiguousarray(predicted, dtype=float)
+    channel = (k, state.x, state.act, state.sent, state.sent_act, state.delays, state.lost,
+               state.pcc_lost, state.load_path, state.stamp, adj, state.compromised,
+               state.attacked, bool(params.pcc_usable[0]), cfg.episode_steps,
+               feeder.base_p_load_mw, params.load_share_p, feeder.base_q_load_mvar,
+               params.load_share_q)
 
-    # 1. broadcast
-    sent = state.sent.copy()
-    sent_act = state.sent_act.copy()
-    sent[k % d1, rows] = state.x
-    sent_act[k % d1, rows] = state.act
-
-    # 2. channel: the packet sent at k - tau arrives unless lost; keep the freshest.
-    k3 = k[:, None, None]
-    tau = np.minimum(state.delays[rows, t_idx], k3)  # (B, N, N)
-    slot = (k3 - tau) % d1
-    j_idx = np.arange(params.n)[None, None, :]
-    value = sent[slot, rows[:, None, None], j_idx]  # (B, N, N, 2): x_j(k - tau_ij) at i
-    flags = sent_act[slot, rows[:, None, None], j_idx]
-    fresh = adj[None] & ~state.lost[rows, t_idx] & (k3 - tau > state.stamp)
-
-    # FDI on delivered packets of compromised links (attacked members only).
-    t = k * cfg.dt_s
-    phi = np.zeros_like(value)
+    # 1. broadcast; 2. channel: the packet sent at k - tau arrives unless lost; keep the
+    # freshest; false data on delivered packets of compromised links (attacked members only);
+    # 3. the predictor fills lost packets, the residual received - predicted on fresh ones.
     attack_state = state.attack
-    target = state.compromised & state.attacked[:, None, None]
-    if params.attack is not None:
-        attack_state, scripted = params.attack.inject(attack_state, k, t, value, target)
-        phi = phi + scripted
-    if injection is not None:
-        phi = phi + np.where(target[..., None], injection, 0.0)
-    phi = np.where(fresh[..., None], phi, 0.0)
-    received = value + phi
-    held = np.where(fresh[..., None], received, state.held)
-    held_act = np.where(fresh[..., None], flags, state.held_act)
-    stamp = np.where(fresh, k3 - tau, state.stamp)
-
-    # 3. predictor fills lost packets; detectors test received - predicted.
-    predicted = params.predictor.predict(state.predictor)
-    used = np.where(fresh[..., None], received, predicted)
-    used = np.where(adj[None, :, :, None], used, 0.0)
-    residual = np.where(fresh[..., None], received - predicted, 0.0)
+    if params.attack is None:
+        (sent, sent_act, fresh, a_pcc, p_load, q_load, phi, held, held_act, stamp, used,
+         residual) = _channel(*channel, injection, state.held, state.held_act, estimate)
+    else:
+        sent, sent_act, value, flags, fresh, sent_at, target, a_pcc, p_load, q_load = _deliver(
+            *channel)
+        attack_state, scripted = params.attack.inject(attack_state, k, k * cfg.dt_s, value,
+                                                      target)
+        phi, held, held_act, stamp, used, residual = _receive(
+            value, flags, fresh, sent_at, target, np.ascontiguousarray(scripted, dtype=float),
+            injection, state.held, state.held_act, state.stamp, estimate, adj)
     pred_state = params.predictor.update(state.predictor, used, fresh)
 
     # 4. attention, reference, protocol
-    att_state, scores = att.update(
+    att_state, scores, a_weights = att.update_with_weights(
         state.attention, used, state.x, fresh, adj, cfg.control.attention,
         params.sigma if sigma is None else sigma,
     )
-    a_weights = att.attention_weights(scores, adj)
     det_state, alarms = detect(state.detectors, residual, fresh, a_weights, adj, cfg.detectors)
     s_next, weights = protocol_step(
         params.protocol, state.x, state.s, used, scores, held_act, state.ref
     )
-    a_pcc = (params.pcc_usable[0] & ~state.pcc_lost[rows, t_idx]).astype(float)
-    ref_next = reference_update(state.x, state.x_pcc, a_pcc, params.protocol.pinned)
 
     # 5. physical outputs and the power flow at the next step's load
     p_out, q_out = _outputs(params, state, s_next)
-    total = state.load_path[rows, np.minimum(k + 1, params.n_steps)]
-    grid = _power_flow(params, total, p_out, q_out, state.v)
-    ok = grid.converged & state.alive
-    x_next, x_pcc = _increments(params, grid)
-    keep = ok[:, None, None]
-    new_state = replace(
-        state, k=k + 1,
-        x=np.where(keep, x_next, state.x), s=np.where(keep, s_next, state.s),
-        ref=np.where(ok[:, None], ref_next, state.ref),
-        act=activation(s_next, params.protocol),
-        x_pcc=np.where(ok[:, None], x_pcc, state.x_pcc),
-        v=np.where(ok[:, None], grid.v_complex, state.v),
+    grid = solve(feeder, p_load, q_load, p_out, q_out, state.v)
+    plan, protocol = params.dispatch, params.protocol
+    k_next, ok, x, s, ref, x_pcc, v, act, n0 = _advance(
+        k, state.alive, grid.converged, grid.p_dg_mw, grid.q_dg_mvar, grid.p_pcc_mw,
+        grid.q_pcc_mvar, grid.v_complex, params.p_base, params.q_base, float(plan.p_pcc_mw),
+        float(plan.q_pcc_mvar), params.pcc_usable, params.pcc_base, state.x, state.s, s_next,
+        state.ref, state.x_pcc, a_pcc, protocol.pinned, state.v,
+        protocol.kind != "traditional", protocol.lo, protocol.hi, protocol.boundary_tol,
+        protocol.is_gfm)
+    if n0 == 0:
+        reference_update(state.x, state.x_pcc, a_pcc, protocol.pinned)  # raises: N0 is empty
+    new_state = SimState(
+        k=k_next, x=x, s=s, ref=ref, act=act, x_pcc=x_pcc, v=v,
         p_out=p_out, q_out=q_out, sent=sent, sent_act=sent_act, stamp=stamp, held=held,
         held_act=held_act, predictor=pred_state, attention=att_state, detectors=det_state,
-        attack=attack_state, alive=ok, grid=grid,
+        attack=attack_state, compromised=state.compromised, attacked=state.attacked,
+        load_path=state.load_path, delays=state.delays, lost=state.lost,
+        pcc_lost=state.pcc_lost, alive=ok, grid=grid,
     )
     info = StepInfo(
         grid=grid, fresh=fresh, used=used, predicted=predicted, phi=phi, scores=scores,
@@ -406,17 +600,10 @@ def step(
 
 def _outputs(params: SimParams, state: SimState, s_next: np.ndarray) -> tuple[np.ndarray, ...]:
     """DG injections for the power flow: setpoints from s(k+1); GFLs clipped (and lagged)."""
-    p_cmd = params.p_base + s_next[..., 0] * np.abs(params.p_base)
-    q_cmd = params.q_base + s_next[..., 1] * np.abs(params.q_base)
-    p_cmd = np.clip(p_cmd, params.p_lim[:, 0], params.p_lim[:, 1])
-    q_cmd = np.clip(q_cmd, params.q_lim[:, 0], params.q_lim[:, 1])
     lag = params.cfg.control.gfl_lag_s
-    if lag > 0:
-        alpha = min(1.0, params.cfg.dt_s / lag)
-        gfl = ~params.feeder.is_gfm
-        p_cmd = np.where(gfl, state.p_out + alpha * (p_cmd - state.p_out), p_cmd)
-        q_cmd = np.where(gfl, state.q_out + alpha * (q_cmd - state.q_out), q_cmd)
-    return p_cmd, q_cmd
+    alpha = min(1.0, params.cfg.dt_s / lag) if lag > 0 else -1.0  # -1: no lag
+    return _outputs_kernel(s_next, params.p_base, params.q_base, params.p_lim, params.q_lim,
+                           state.p_out, state.q_out, alpha, params.feeder.is_gfm)
 
 
 def rngs_from_seeds(seeds: Sequence[int]) -> list[np.random.Generator]:

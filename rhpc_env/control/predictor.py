@@ -11,7 +11,8 @@ Two predictors:
 
 * ``hold``: the last value used (zero-order hold).
 * ``lstm``: the paper's LSTM predictor (Algorithm 1), run statefully, one cell step per
-  simulation step, vectorised in numpy over all links at once. Its inputs are the value used,
+  simulation step over all links at once (compiled kernels around numpy's matmul and tanh, whose
+  float32 rounding the cell keeps, in chunks of links). Its inputs are the value used,
   its first difference and the staleness (steps since the last fresh packet, the paper's
   t_local); it predicts the increment over the last value, x^(k) = v(k-1) + delta, so that it
   extrapolates the load ramps. It is trained by ``python train/predictor.py`` (torch); the
@@ -30,12 +31,16 @@ values clipped to +-``VALUE_LIMIT``) and the LSTM's normalised inputs are clippe
 from __future__ import annotations
 
 import dataclasses
-import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
+from llvmlite import ir
+from numba.extending import intrinsic
+
+from rhpc_env.control.attention import readonly
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("lstm_predictor.npz")
 """Where :func:`make_predictor` looks for the shipped LSTM weights."""
@@ -48,6 +53,20 @@ AGE_CAP = 1_000_000
 
 N_FEATURES = 5
 """LSTM inputs per step: value (P, Q), first difference (P, Q), staleness."""
+
+CHUNK = 1024
+"""Links per pass of the cell (at most): a chunk's gate rows (4H x CHUNK) stay in cache between
+the products, the tanh and the cell update. The result does not depend on it: every link's
+arithmetic is its own (BLAS's gemm computes every column alike; no chunk has a single column,
+for which numpy would call gemv instead)."""
+
+
+def _chunks(m: int) -> list[int]:
+    """The widths of the chunks of m links: as few as CHUNK allows, as even as possible."""
+    count = max(1, -(-m // CHUNK))
+    base, extra = divmod(m, count)
+    return [base + 1] * extra + [base] * (count - extra)
+
 
 FORMAT_VERSION = 1
 
@@ -63,8 +82,8 @@ class PredictorState:
     ``last``: shape + (2,), the value used at the previous step. ``pred``: shape + (2,), the
     estimate of the current step (read-only; returned by ``predict``). ``age``: shape, int64 steps
     since the last fresh packet (0 when the last value was fresh). ``h``, ``c``: shape + (H,),
-    the LSTM's hidden and cell state (None for ``hold``; views of hidden-major arrays, so
-    possibly not C-contiguous). Treat states as immutable: ``update`` never writes into one.
+    the LSTM's hidden and cell state (None for ``hold``). Treat states as immutable: ``update``
+    never writes into one.
     """
 
     last: np.ndarray
@@ -117,13 +136,140 @@ class Predictor(ABC):
         (shape, bool: True where a packet arrived, False where the prediction was used)."""
 
 
-def _sanitise(value: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    """float64 copy of value with NaN -> fallback and everything clipped to +-VALUE_LIMIT."""
-    v = np.clip(np.asarray(value, dtype=np.float64), -VALUE_LIMIT, VALUE_LIMIT)
-    nan = np.isnan(v)
-    if nan.any():
-        v = np.where(nan, fallback, v)
-    return v
+@numba.njit(cache=True)
+def _link_step(value, fallback, age, fresh, k, v, new_age):  # pragma: no cover (compiled)
+    """The per-link bookkeeping of an update, link k of flat arrays (value, fallback, v (L, 2);
+    age, fresh, new_age (L,)): the value used, clipped to +-VALUE_LIMIT with NaN -> the fallback
+    (not clipped), and the staleness min(age + 1, AGE_CAP), 0 where fresh."""
+    for m in range(2):
+        x = value[k, m]
+        v[k, m] = fallback[k, m] if x != x else min(max(x, -VALUE_LIMIT), VALUE_LIMIT)
+    new_age[k] = 0 if fresh[k] else min(age[k] + 1, AGE_CAP)
+
+
+@numba.njit(cache=True)
+def _step_links(value, fallback, age, fresh):  # pragma: no cover (compiled)
+    """:func:`_link_step` on every link of value, fallback (shape + (2,)) and age, fresh
+    (shape): the values used and the new staleness, of those shapes."""
+    v = np.empty(value.shape)
+    new_age = np.empty(age.shape, dtype=np.int64)
+    value2, fallback2, v2 = value.reshape(-1, 2), fallback.reshape(-1, 2), v.reshape(-1, 2)
+    age1, fresh1, new_age1 = age.reshape(-1), fresh.reshape(-1), new_age.reshape(-1)
+    for k in range(age1.shape[0]):
+        _link_step(value2, fallback2, age1, fresh1, k, v2, new_age1)
+    return v, new_age
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):  # pragma: no cover (compiled)
+    """a * b + c rounded once (LLVM's fma), all of one float type."""
+    sig = a(a, a, a)
+
+    def codegen(context, builder, signature, args):
+        ty = context.get_value_type(signature.return_type)
+        fn = builder.module.declare_intrinsic("llvm.fma", [ty], ir.FunctionType(ty, [ty] * 3))
+        return builder.call(fn, args)
+
+    return sig, codegen
+
+
+@numba.njit(cache=True)
+def _matmul_into(w, u, out):  # pragma: no cover (compiled)
+    """out = w @ u (w (M, K), u (K, n), out (M, n)) in the cell's dtype, each entry a chain of
+    fused multiply-adds over k in order from 0: numpy's matmul (BLAS gemm) bit for bit, and
+    the same for every n (BLAS switches to gemv for a single column). Used for the small head
+    (M = 2), where BLAS's call costs more than the products; the gates stay BLAS's."""
+    for i in range(out.shape[0]):
+        for k in range(out.shape[1]):
+            out[i, k] = 0.0
+        for f in range(u.shape[0]):
+            wf = w[i, f]
+            for k in range(out.shape[1]):
+                out[i, k] = _fma(wf, u[f, k], out[i, k])
+
+
+@numba.njit(cache=True)
+def _lstm_inputs(value, fallback, last, age, fresh, gain, offset, age_max, clip, h_old, c0,
+                 v, new_age, u):  # pragma: no cover (compiled)
+    """Links c0 .. c0 + n of an update (n = u.shape[1]; value, fallback, last, v: shape + (2,);
+    age, fresh, new_age: shape; h_old: shape + (H,); all C-contiguous): the value used and the
+    staleness (into v, new_age, see :func:`_link_step`) and the cell inputs u (5 + 1 + H, n) =
+    [clip([v, v - last, min(age, age_max)] * gain + offset, +-clip) (computed in float64), 1,
+    h_old] in the cell's dtype (hidden-major: each input a contiguous row)."""
+    n, hid = u.shape[1], h_old.shape[-1]
+    value2, fallback2, last2 = value.reshape(-1, 2), fallback.reshape(-1, 2), last.reshape(-1, 2)
+    age1, fresh1, h2 = age.reshape(-1), fresh.reshape(-1), h_old.reshape(-1, hid)
+    v2, new_age1 = v.reshape(-1, 2), new_age.reshape(-1)
+    for k in range(c0, c0 + n):
+        _link_step(value2, fallback2, age1, fresh1, k, v2, new_age1)
+    for k in range(n):
+        for m in range(2):
+            x = v2[c0 + k, m] * gain[m] + offset[m]
+            u[m, k] = min(max(x, -clip), clip)
+            d = v2[c0 + k, m] - last2[c0 + k, m]
+            u[2 + m, k] = min(max(d * gain[2 + m] + offset[2 + m], -clip), clip)
+        x = min(float(new_age1[c0 + k]), age_max) * gain[4] + offset[4]
+        u[4, k] = min(max(x, -clip), clip)
+        u[N_FEATURES, k] = 1.0  # the bias rides on a row of ones
+        for j in range(hid):
+            u[N_FEATURES + 1 + j, k] = h2[c0 + k, j]
+
+
+@numba.njit(cache=True)
+def _lstm_cell(t, c_old, c0, c):  # pragma: no cover (compiled)
+    """c = sig(f) c_old + sig(i) g with sig = (1 + tanh) / 2, in the cell's dtype, for the n
+    links of a chunk starting at link c0: from its gate rows t = tanh(z) (4H, n) ordered
+    (i, f, o, g) and c_old (shape + (H,)), c (H, n) = ((tf c + c) + (ti g + g)) / 2."""
+    hid, n = c.shape
+    c2 = c_old.reshape(-1, hid)
+    for j in range(hid):
+        for k in range(n):
+            ti, tf, g = t[j, k], t[hid + j, k], t[3 * hid + j, k]
+            co = c2[c0 + k, j]
+            c[j, k] = ((tf * co + co) + (ti * g + g)) * 0.5
+
+
+@numba.njit(cache=True)
+def _lstm_output(t, c, tanh_c, c0, w_head, b_head, out_scale, v, h_new, c_new, h, head,
+                 pred):  # pragma: no cover (compiled)
+    """The chunk's new state at links c0..: h = sig(o) tanh(c) = (to tanh(c) + tanh(c)) / 2 in
+    the cell's dtype (into the scratch h (H, n) and h_new) and c (into c_new; both shape + (H,));
+    then the prediction x^ = v + (w_head h + b_head) * out_scale (float64, into pred, shape +
+    (2,)), with w_head h in the cell's dtype (into the scratch head (2, n))."""
+    hid, n = c.shape
+    h2, c2 = h_new.reshape(-1, hid), c_new.reshape(-1, hid)
+    for j in range(hid):
+        for k in range(n):
+            tc = tanh_c[j, k]
+            h[j, k] = (t[2 * hid + j, k] * tc + tc) * 0.5
+    for k in range(n):
+        for j in range(hid):
+            h2[c0 + k, j] = h[j, k]
+            c2[c0 + k, j] = c[j, k]
+    _matmul_into(w_head, h, head)
+    v2, pred2 = v.reshape(-1, 2), pred.reshape(-1, 2)
+    for k in range(n):
+        for m in range(2):
+            pred2[c0 + k, m] = v2[c0 + k, m] + (np.float64(head[m, k]) + b_head[m]) * out_scale[m]
+
+
+def _used_values(
+    state: PredictorState, value: np.ndarray, fresh: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The arguments of :func:`_step_links` (C-contiguous, shapes checked)."""
+    value = np.ascontiguousarray(value, dtype=np.float64)
+    fresh = np.ascontiguousarray(fresh, dtype=bool)
+    _check_shapes(state.shape, value, fresh)
+    return (value, np.ascontiguousarray(state.pred, dtype=np.float64),
+            np.ascontiguousarray(state.age, dtype=np.int64), fresh)
+
+
+def _initial_values(shape: tuple[int, ...], x0: np.ndarray) -> np.ndarray:
+    """x0 broadcast to shape + (2,), sanitised (NaN -> 0), read-only."""
+    x = np.ascontiguousarray(np.broadcast_to(np.asarray(x0, dtype=np.float64), shape + (2,)))
+    v, _ = _step_links(x, _readonly(np.zeros(shape + (2,))), np.zeros(shape, dtype=np.int64),
+                       np.ones(shape, dtype=bool))
+    return _readonly(v)
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -139,12 +285,6 @@ def _check_shapes(shape: tuple[int, ...], value: np.ndarray, fresh: np.ndarray) 
         )
 
 
-def _next_age(age: np.ndarray, fresh: np.ndarray) -> np.ndarray:
-    out = np.minimum(age + 1, AGE_CAP)
-    out[fresh] = 0
-    return out
-
-
 class HoldPredictor(Predictor):
     """Zero-order hold: the estimate is the last value used."""
 
@@ -152,16 +292,15 @@ class HoldPredictor(Predictor):
 
     def init_state(self, shape: tuple[int, ...], x0: np.ndarray) -> PredictorState:
         shape = tuple(int(s) for s in shape)
-        x = _sanitise(np.broadcast_to(x0, shape + (2,)), 0.0)
-        return PredictorState(last=_readonly(x), pred=x, age=np.zeros(shape, dtype=np.int64))
+        x = _initial_values(shape, x0)
+        return PredictorState(last=x, pred=x, age=np.zeros(shape, dtype=np.int64))
 
     def update(
         self, state: PredictorState, value: np.ndarray, fresh: np.ndarray
     ) -> PredictorState:
-        value, fresh = np.asarray(value), np.asarray(fresh, dtype=bool)
-        _check_shapes(state.shape, value, fresh)
-        v = _readonly(_sanitise(value, state.pred))
-        return PredictorState(last=v, pred=v, age=_next_age(state.age, fresh))
+        v, age = _step_links(*_used_values(state, value, fresh))
+        v = _readonly(v)
+        return PredictorState(last=v, pred=v, age=age)
 
 
 @dataclass(frozen=True)
@@ -253,7 +392,7 @@ class LSTMWeights:
 
 
 class LSTMPredictor(Predictor):
-    """The LSTM predictor, stateful, one cell step per :meth:`update`, vectorised in numpy.
+    """The LSTM predictor, stateful, one cell step per :meth:`update`, over all links at once.
 
     ``dtype`` is the precision of the cell arithmetic (float32 by default, for speed; float64
     matches torch in double to ~1e-15). Values, differences and predictions stay float64.
@@ -277,13 +416,13 @@ class LSTMPredictor(Predictor):
         self._bo = w.b_head.copy()
         self._out_scale = w.out_scale
         # Features u = clip(raw * gain + offset) with raw = [v, d, min(age, age_max)].
-        self._gain = np.concatenate([1 / w.v_std, 1 / w.d_std, [1 / w.age_max]])[:, None]
-        self._offset = np.concatenate([-w.v_mean / w.v_std, [0.0, 0.0, 0.0]])[:, None]
-        self._scratch: dict[int, tuple[np.ndarray, ...]] = {}
+        self._gain = np.concatenate([1 / w.v_std, 1 / w.d_std, [1 / w.age_max]])
+        self._offset = np.concatenate([-w.v_mean / w.v_std, [0.0, 0.0, 0.0]])
+        self._scratch: dict[int, tuple] = {}
 
     def init_state(self, shape: tuple[int, ...], x0: np.ndarray) -> PredictorState:
         shape = tuple(int(s) for s in shape)
-        x = _readonly(_sanitise(np.broadcast_to(x0, shape + (2,)), 0.0))
+        x = _initial_values(shape, x0)
         zeros = np.zeros(shape + (self._hid,), dtype=self.dtype)
         start = PredictorState(last=x, pred=x, age=np.zeros(shape, dtype=np.int64),
                                h=zeros, c=zeros)
@@ -292,61 +431,46 @@ class LSTMPredictor(Predictor):
     def update(
         self, state: PredictorState, value: np.ndarray, fresh: np.ndarray
     ) -> PredictorState:
-        value, fresh = np.asarray(value), np.asarray(fresh, dtype=bool)
-        shape = state.shape
-        _check_shapes(shape, value, fresh)
-        v = _readonly(_sanitise(value, state.pred))
-        age = _next_age(state.age, fresh)
-        # Internally everything is feature-major, (features, links), so that every gate is a
-        # contiguous block of rows; the state keeps shape + (H,) views of those arrays.
-        m, hid, nf = math.prod(shape), self._hid, N_FEATURES
-        raw, x, t, tmp = self._buffers(m)
-        raw[:2] = v.reshape(m, 2).T
-        np.subtract(raw[:2], state.last.reshape(m, 2).T, out=raw[2:4])
-        np.minimum(age.reshape(m), self.weights.age_max, out=raw[4])
-        raw *= self._gain
-        raw += self._offset
-        clip = self.weights.input_clip
-        np.clip(raw, -clip, clip, out=raw)
-        x[:nf] = raw
-        x[nf + 1:] = state.h.reshape(m, hid).T
-        np.matmul(self._w, x, out=t)
-        np.tanh(t, out=t)
-        ti, tf, to, g = (t[j * hid: (j + 1) * hid] for j in range(4))
-        # c = sig(f) c + sig(i) g and h = sig(o) tanh(c), with sig = (1 + t) / 2.
-        hc = np.empty((2, hid, m), dtype=self.dtype)  # the new state (h, c)
-        h, c = hc[0], hc[1]
-        c_old = state.c.reshape(m, hid).T
-        np.multiply(tf, c_old, out=c)
-        c += c_old
-        np.multiply(ti, g, out=tmp)
-        tmp += g
-        c += tmp
-        c *= 0.5
-        np.tanh(c, out=tmp)
-        np.multiply(to, tmp, out=h)
-        h += tmp
-        h *= 0.5
-        delta = np.matmul(self._wo, h, out=raw[:2]).T  # (m, 2), float64
-        delta += self._bo
-        delta *= self._out_scale
-        pred = _readonly(v + delta.reshape(shape + (2,)))
-        return PredictorState(last=v, pred=pred, age=age, h=h.T.reshape(shape + (hid,)),
-                              c=c.T.reshape(shape + (hid,)))
+        # The links go through the cell a chunk at a time, hidden-major within a chunk (each
+        # gate a contiguous row) and its gate rows staying in cache. The gates' matmul (BLAS)
+        # and the tanh (SIMD) are numpy's: their float32 rounding is the cell's.
+        w = self.weights
+        value, pred, age, fresh = _used_values(state, value, fresh)
+        last = readonly(np.ascontiguousarray(state.last, dtype=np.float64))
+        h_old, c_old = np.ascontiguousarray(state.h), np.ascontiguousarray(state.c)
+        v, new_pred = np.empty(value.shape), np.empty(value.shape)
+        new_age = np.empty(age.shape, dtype=np.int64)
+        h_new, c_new = np.empty(h_old.shape, self.dtype), np.empty(h_old.shape, self.dtype)
+        for c0, (u, t, c, tanh_c, h, head) in self._chunk_buffers(age.size):
+            _lstm_inputs(value, pred, last, age, fresh, self._gain, self._offset, w.age_max,
+                         w.input_clip, h_old, c0, v, new_age, u)
+            np.matmul(self._w, u, out=t)
+            np.tanh(t, out=t)
+            _lstm_cell(t, c_old, c0, c)
+            np.tanh(c, out=tanh_c)
+            _lstm_output(t, c, tanh_c, c0, self._wo, self._bo, self._out_scale, v, h_new, c_new,
+                         h, head, new_pred)
+        return PredictorState(last=_readonly(v), pred=_readonly(new_pred), age=new_age,
+                              h=h_new, c=c_new)
 
-    def _buffers(self, m: int) -> tuple[np.ndarray, ...]:
-        """Scratch arrays reused across steps (fresh ones each step cost page faults)."""
-        bufs = self._scratch.get(m)
-        if bufs is None:
-            nf, hid = N_FEATURES, self._hid
-            x = np.empty((nf + 1 + hid, m), dtype=self.dtype)
-            x[nf] = 1.0
-            bufs = (np.empty((nf, m)), x, np.empty((4 * hid, m), dtype=self.dtype),
-                    np.empty((hid, m), dtype=self.dtype))
+    def _chunk_buffers(self, m: int) -> list[tuple[int, tuple[np.ndarray, ...]]]:
+        """For m links, each chunk's first link and its scratch arrays, reused across steps
+        (fresh ones each step cost page faults): the cell inputs, the gate rows, c, tanh(c), h
+        and the head's output, C-contiguous blocks of the chunk's width."""
+        chunks = self._scratch.get(m)
+        if chunks is None:
+            widths = _chunks(m)
+            rows = (N_FEATURES + 1 + self._hid, 4 * self._hid, self._hid, self._hid, self._hid, 2)
+            full = [np.empty(r * widths[0], dtype=self.dtype) for r in rows]
+            chunks, c0 = [], 0
+            for n in widths:
+                blocks = tuple(a[: r * n].reshape(r, n) for a, r in zip(full, rows, strict=True))
+                chunks.append((c0, blocks))
+                c0 += n
             if len(self._scratch) >= 8:
                 self._scratch.clear()
-            self._scratch[m] = bufs
-        return bufs
+            self._scratch[m] = chunks
+        return chunks
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_scratch": {}}

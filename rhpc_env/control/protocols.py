@@ -24,8 +24,12 @@ Conventions: adj (N, N) bool, adj[i, j] when i receives from j; x, s (B, N, 2) s
 increments (dim 0 = P, dim 1 = Q) measured / commanded; recv (B, N, N, 2) the value i uses for j;
 entries off adj are ignored whatever they hold. Received values are sanitised like the attention
 features (+-inf and |v| > 1e15 clipped to +-1e15, NaN to +1e15; see
-:mod:`rhpc_env.control.attention`), and excluded entries are removed by np.where, never by
-multiplying with 0, so every output is finite even under an injection of 1e12 or inf.
+:mod:`rhpc_env.control.attention`), and excluded entries are skipped, never multiplied by 0,
+so every output is finite even under an injection of 1e12 or inf.
+
+Implementation: one compiled kernel (numba) per call loops over (batch, receiver, dimension,
+sender); the per-row rules (softmax, W-MSR, median, the weighted sum) are shared helpers, also
+behind the array functions of the same names.
 
 X_i is the box of eq. (constraints) in x-units from the base setpoints passed in (the tertiary
 dispatch may differ from the table); GFM units have X_i = R^2 (the paper's assumption), whatever
@@ -37,13 +41,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.control.attention import link_values, masked_softmax, sanitize
+from rhpc_env.control.attention import clean_value, readonly, softmax_row
 
 ProtocolKind = Literal["rhpc", "traditional", "wmsr", "median"]
 KINDS: tuple[str, ...] = ("rhpc", "traditional", "wmsr", "median")
+RHPC, TRADITIONAL, WMSR, MEDIAN = range(4)  # the kinds' codes in the compiled step
 
 
 @dataclass(frozen=True, eq=False)
@@ -132,6 +138,24 @@ def protocol_params(
     )
 
 
+@numba.njit(cache=True)
+def activation_row(state, r, lo, hi, tol, is_gfm, out):  # pragma: no cover (compiled)
+    """Row r of :func:`activation` (state, out (R, N, 2)) for the kinds with an activation."""
+    for i in range(state.shape[1]):
+        for m in range(2):
+            v = state[r, i, m]
+            on_boundary = v <= lo[i, m] + tol or v >= hi[i, m] - tol
+            out[r, i, m] = 1.0 if is_gfm[i] or not on_boundary else 0.0
+
+
+@numba.njit(cache=True)
+def _activation_kernel(state, lo, hi, tol, is_gfm):  # pragma: no cover (compiled)
+    out = np.empty(state.shape)
+    for r in range(state.shape[0]):
+        activation_row(state, r, lo, hi, tol, is_gfm, out)
+    return out
+
+
 def activation(state: np.ndarray, params: ProtocolParams) -> np.ndarray:
     """(B, N, 2) float 0/1, eq. activation: a^ac_{j,m} = 0 while GFL j's state lies within
     ``boundary_tol`` of the boundary of X_j in dimension m, else 1; always 1 for GFMs, and all
@@ -139,9 +163,9 @@ def activation(state: np.ndarray, params: ProtocolParams) -> np.ndarray:
     state = np.asarray(state, dtype=float)
     if params.kind == "traditional":
         return np.ones_like(state)
-    tol = params.boundary_tol
-    on_boundary = (state <= params.lo + tol) | (state >= params.hi - tol)
-    return np.where(params.is_gfm[None, :, None] | ~on_boundary, 1.0, 0.0)
+    flat = np.ascontiguousarray(state).reshape(-1, params.n, 2)
+    return _activation_kernel(flat, params.lo, params.hi, params.boundary_tol,
+                              params.is_gfm).reshape(state.shape)
 
 
 def neighbour_activation(act: np.ndarray, adj: np.ndarray) -> np.ndarray:
@@ -150,75 +174,142 @@ def neighbour_activation(act: np.ndarray, adj: np.ndarray) -> np.ndarray:
     return np.where(np.asarray(adj, dtype=bool)[None, :, :, None], act[:, None, :, :], 0.0)
 
 
-def wmsr_weights(
-    values: np.ndarray, x: np.ndarray, cand: np.ndarray, f: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """W-MSR (LeBlanc et al. 2013) as weights: uniform over the candidates that survive trimming.
+# The neighbour terms, one receiver and one dimension at a time (rows over the senders j).
 
-    values (B, N, N, 2) finite, x (B, N, 2) own states, cand (B, N, N, 2) bool candidates. Drops
-    the min(F, #above) largest values strictly above x_i and the min(F, #below) smallest strictly
-    below it. Returns weights (B, N, N, 2) and has_any (B, N, 2) (some candidate survived).
+
+@numba.njit(cache=True)
+def _sorts_before(a: float, ia: int, b: float, ib: int) -> bool:  # pragma: no cover (compiled)
+    """Whether (a, index ia) precedes (b, ib) in a stable ascending sort (NaN last, as numpy)."""
+    if a < b or (a == a and b != b):
+        return True
+    if b < a or (b == b and a != a):
+        return False
+    return ia < ib
+
+
+@numba.njit(cache=True)
+def _rank(keys, j: int) -> int:  # pragma: no cover (compiled)
+    """Position of entry j when ``keys`` are sorted stably (ties by index)."""
+    r = 0
+    for k in range(keys.shape[0]):
+        if k != j and _sorts_before(keys[k], k, keys[j], j):
+            r += 1
+    return r
+
+
+@numba.njit(cache=True)
+def _wmsr_row(values, xi, cand, f, keys, out) -> bool:  # pragma: no cover (compiled)
+    """W-MSR weights of one row into ``out``; returns whether a candidate survived.
+
+    Drops the min(F, #above) largest candidates strictly above xi and the min(F, #below)
+    smallest strictly below (ties by index), uniform weights over the rest. ``keys``: scratch.
     """
-    xi = x[:, :, None, :]
-    above = cand & (values > xi)
-    below = cand & (values < xi)
-    rank_above = _ranks(np.where(above, -values, np.inf))
-    rank_below = _ranks(np.where(below, values, np.inf))
-    keep = cand & ~((above & (rank_above < f)) | (below & (rank_below < f)))
-    count = keep.sum(axis=2, keepdims=True)
-    weights = np.where(keep, 1.0 / np.maximum(count, 1), 0.0)
-    return weights, count[:, :, 0, :] > 0
+    n = values.shape[0]
+    for j in range(n):  # descending among those above: sort -value
+        keys[j] = -values[j] if cand[j] and values[j] > xi else np.inf
+    for j in range(n):
+        out[j] = 1.0 if cand[j] and not (values[j] > xi and _rank(keys, j) < f) else 0.0
+    for j in range(n):
+        keys[j] = values[j] if cand[j] and values[j] < xi else np.inf
+    count = 0
+    for j in range(n):
+        if out[j] > 0 and values[j] < xi and _rank(keys, j) < f:
+            out[j] = 0.0
+        if out[j] > 0:
+            count += 1
+    for j in range(n):
+        if out[j] > 0:
+            out[j] = 1.0 / max(count, 1)
+    return count > 0
 
 
-def _ranks(key: np.ndarray) -> np.ndarray:
-    """Ascending rank of each entry along the neighbour axis (ties by index)."""
-    order = np.argsort(key, axis=2, kind="stable")
-    ranks = np.empty_like(order)
-    np.put_along_axis(ranks, order, np.arange(key.shape[2])[None, None, :, None], axis=2)
-    return ranks
+@numba.njit(cache=True)
+def _median_row(values, cand, keys, out) -> bool:  # pragma: no cover (compiled)
+    """Median weights of one row into ``out``: 1 on the middle candidate (odd count), 1/2 on
+    the two middle ones (even count), ties by index; returns whether there is a candidate."""
+    n = values.shape[0]
+    count = 0
+    for j in range(n):
+        keys[j] = values[j] if cand[j] else np.inf
+        count += 1 if cand[j] else 0
+    lo, hi = max((count - 1) // 2, 0), count // 2
+    for j in range(n):
+        r = _rank(keys, j)
+        out[j] = 0.5 * ((1.0 if r == lo else 0.0) + (1.0 if r == hi else 0.0)) if count else 0.0
+    return count > 0
 
 
-def median_weights(values: np.ndarray, cand: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The median of the candidates as weights: 1 on the middle value (odd count), 1/2 on each
-    of the two middle values (even count). Returns weights (B, N, N, 2) and has_any (B, N, 2)."""
-    order = np.argsort(np.where(cand, values, np.inf), axis=2, kind="stable")
-    count = cand.sum(axis=2, keepdims=True)
-    lo_idx = np.take_along_axis(order, np.maximum((count - 1) // 2, 0), axis=2)
-    hi_idx = np.take_along_axis(order, count // 2, axis=2)
-    j = np.arange(values.shape[2])[None, None, :, None]
-    weights = 0.5 * ((j == lo_idx).astype(float) + (j == hi_idx).astype(float))
-    has_any = count[:, :, 0, :] > 0
-    return np.where(has_any[:, :, None, :], weights, 0.0), has_any
+@numba.njit(cache=True)
+def _weighted_row(weights, values) -> float:  # pragma: no cover (compiled)
+    """sum_j w_j x~_j over the entries of positive weight (the others excluded, not multiplied)."""
+    acc = 0.0
+    for j in range(weights.shape[0]):
+        if weights[j] > 0:
+            acc += weights[j] * values[j]
+    return acc
 
 
-def weighted_sum(weights: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """(B, N, 2) sum_j w_ij x~_ij with entries of zero weight excluded by masking."""
-    return np.where(weights > 0, weights * values, 0.0).sum(axis=2)
+@numba.njit(cache=True)
+def _step_kernel(kind, renormalise, c, f, gain, is_gfm, lo, hi, adj, x, s, recv, scores,
+                 nbr_active, ref):  # pragma: no cover (compiled)
+    """The protocol step for every receiver and dimension; see :func:`step`."""
+    b, n = x.shape[0], x.shape[1]
+    s_next = np.empty((b, n, 2))
+    weights = np.empty((b, n, n, 2))
+    values = np.empty(n)
+    cand = np.empty(n, dtype=np.bool_)
+    active = np.empty(n, dtype=np.bool_)
+    w = np.empty(n)
+    w_all = np.empty(n)
+    keys = np.empty(n)
+    for bb in range(b):
+        for i in range(n):
+            gfm = is_gfm[i]
+            if kind == RHPC or kind == TRADITIONAL:  # the softmax over all of i's links
+                softmax_row(scores[bb, i], adj[i], w_all)
+            for m in range(2):
+                every_link = True  # whether the candidates are all of i's links
+                for j in range(n):
+                    values[j] = clean_value(recv[bb, i, j, m]) if adj[i, j] else 0.0
+                    active[j] = adj[i, j] and nbr_active[bb, i, j, m] > 0.5  # NaN: inactive
+                    cand[j] = active[j] if gfm and kind != TRADITIONAL else adj[i, j]
+                    every_link = every_link and cand[j] == adj[i, j]
+                xi = x[bb, i, m]
+                if kind == WMSR:
+                    has_any = _wmsr_row(values, xi, cand, f, keys, w)
+                elif kind == MEDIAN:
+                    has_any = _median_row(values, cand, keys, w)
+                elif kind == RHPC and not renormalise:  # the literal form: times A^ac for GFMs
+                    has_any = False
+                    for j in range(n):
+                        w[j] = 0.0 if gfm and not active[j] else w_all[j]
+                        has_any = has_any or cand[j]
+                elif every_link:  # the softmax over the candidates is the one over all links
+                    has_any = False
+                    for j in range(n):
+                        w[j] = w_all[j]
+                        has_any = has_any or cand[j]
+                else:
+                    has_any = softmax_row(scores[bb, i], cand, w)
+                consensus = _weighted_row(w, values) if has_any else xi
+                if gfm:
+                    track = gain[i] * (clean_value(ref[bb, m]) - xi) if gain[i] > 0 else 0.0
+                    out = (1.0 - c) * xi + c * consensus + c * track
+                elif kind == TRADITIONAL:
+                    out = s[bb, i, m] + c * (consensus - xi)
+                else:  # the projection on X_i (NaN stays NaN, as np.clip)
+                    out = (1.0 - c) * xi + c * consensus
+                    if out < lo[i, m]:
+                        out = lo[i, m]
+                    if out > hi[i, m]:
+                        out = hi[i, m]
+                s_next[bb, i, m] = out
+                for j in range(n):
+                    weights[bb, i, j, m] = w[j]
+    return s_next, weights
 
 
-def _consensus_weights(
-    params: ProtocolParams,
-    values: np.ndarray,
-    x: np.ndarray,
-    scores: np.ndarray,
-    nbr_active: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Weights (B, N, N, 2) of the neighbour term and has_any (B, N, 2) for every node."""
-    link = np.broadcast_to(params.adj[None, :, :, None], values.shape)
-    active = link & (np.nan_to_num(np.asarray(nbr_active, dtype=float)) > 0.5)
-    gfm = params.is_gfm[None, :, None, None]
-    gfm_cand = link if params.kind == "traditional" else active
-    cand = np.where(gfm, gfm_cand, link)
-    if params.kind == "wmsr":
-        return wmsr_weights(values, x, cand, params.wmsr_f)
-    if params.kind == "median":
-        return median_weights(values, cand)
-    scores4 = np.broadcast_to(np.asarray(scores, dtype=float)[..., None], values.shape)
-    if params.kind == "rhpc" and not params.renormalise:
-        w_all, _ = masked_softmax(scores4, link)
-        weights = np.where(gfm & ~active, 0.0, w_all)
-        return weights, cand.any(axis=2)
-    return masked_softmax(scores4, cand)
+_NO_SCORES = np.zeros((1, 1, 1))
 
 
 def step(
@@ -241,20 +332,56 @@ def step(
     """
     if params.kind not in KINDS:
         raise ValueError(f"unknown protocol {params.kind!r}; kinds are {list(KINDS)}")
-    x = np.asarray(x, dtype=float)
-    values = link_values(recv, params.adj)
-    weights, has_any = _consensus_weights(params, values, x, scores, nbr_active)
-    consensus = np.where(has_any, weighted_sum(weights, values), x)
-    c = params.c
-    b = params.b[None, :, None]
-    tracking = np.where(b > 0, b * (sanitize(np.asarray(ref, dtype=float))[:, None, :] - x), 0.0)
-    gfm_next = (1.0 - c) * x + c * consensus + c * tracking
-    if params.kind == "traditional":
-        gfl_next = np.asarray(s, dtype=float) + c * (consensus - x)
-    else:
-        gfl_next = np.clip((1.0 - c) * x + c * consensus, params.lo, params.hi)
-    s_next = np.where(params.is_gfm[None, :, None], gfm_next, gfl_next)
-    return s_next, weights
+    kind = KINDS.index(params.kind)
+    x = np.ascontiguousarray(x, dtype=float)
+    b, n = x.shape[0], params.n
+    if x.shape != (b, n, 2):
+        raise ValueError(f"x must have shape (B, {n}, 2), got {x.shape}")
+    recv = _full(recv, (b, n, n, 2), float)
+    nbr_active = _full(nbr_active, (b, n, n, 2), float)
+    ref = _full(ref, (b, 2), float)
+    s = _full(s, (b, n, 2), float) if kind == TRADITIONAL else x
+    scores = _full(scores, (b, n, n), float) if kind in (RHPC, TRADITIONAL) else _NO_SCORES
+    return _step_kernel(kind, params.renormalise, params.c, params.wmsr_f, params.b,
+                        params.is_gfm, params.lo, params.hi, params.adj, x, s, recv, scores,
+                        nbr_active, ref)
+
+
+def _full(a, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    """``a`` as a C-contiguous array of ``shape`` (broadcast, copied only if needed)."""
+    a = np.ascontiguousarray(a, dtype=dtype)
+    return a if a.shape == shape else np.ascontiguousarray(np.broadcast_to(a, shape))
+
+
+@numba.njit(cache=True)
+def pinned_count(pinned) -> int:  # pragma: no cover (compiled)
+    """|N0|."""
+    n0 = 0
+    for i in range(pinned.shape[0]):
+        n0 += 1 if pinned[i] else 0
+    return n0
+
+
+@numba.njit(cache=True)
+def reference_row(x, x_pcc, a_pcc, pinned, bb, out):  # pragma: no cover (compiled)
+    """Row bb of :func:`reference_update` into out (B, 2)."""
+    n0 = pinned_count(pinned)
+    on = a_pcc[bb] > 0.5
+    for m in range(2):
+        total = 0.0
+        for i in range(x.shape[1]):
+            if pinned[i]:
+                total += x[bb, i, m]
+        total += clean_value(x_pcc[bb, m]) if on else 0.0
+        out[bb, m] = total / (n0 + (1.0 if on else 0.0))
+
+
+@numba.njit(cache=True)
+def _reference_kernel(x, x_pcc, a_pcc, pinned):  # pragma: no cover (compiled)
+    out = np.empty((x.shape[0], 2))
+    for bb in range(x.shape[0]):
+        reference_row(x, x_pcc, a_pcc, pinned, bb, out)
+    return out, pinned_count(pinned)
 
 
 def reference_update(
@@ -268,12 +395,11 @@ def reference_update(
     towards zero; dividing by |N0| + A_pcc keeps the fixed point. x (B, N, 2), x_pcc (B, 2) (its
     value is ignored, NaN included, where A_pcc = 0), a_pcc (B,) 0/1, pinned (N,) bool (N0).
     """
-    x = np.asarray(x, dtype=float)
-    pinned = np.asarray(pinned, dtype=bool)
-    n0 = int(pinned.sum())
+    x = np.ascontiguousarray(x, dtype=float)
+    b = x.shape[0]
+    a_pcc = _full(np.asarray(a_pcc, dtype=float).reshape(-1), (b,), float)
+    ref, n0 = _reference_kernel(x, _full(x_pcc, (b, 2), float), a_pcc,
+                                readonly(np.ascontiguousarray(pinned, dtype=bool)))
     if n0 == 0:
         raise ValueError("the pinned set N0 is empty: the reference is undefined")
-    on = np.asarray(a_pcc, dtype=float).reshape(-1) > 0.5
-    pcc = np.where(on[:, None], sanitize(np.asarray(x_pcc, dtype=float)), 0.0)
-    total = x[:, pinned, :].sum(axis=1) + pcc
-    return total / (n0 + on.astype(float))[:, None]
+    return ref

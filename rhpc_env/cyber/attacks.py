@@ -33,6 +33,8 @@ Randomness (per-link signs, phases) is drawn at :meth:`ScriptedAttack.reset` fro
 depend on the others. A generator is only drawn from when the config asks for randomness
 (``random_sign`` / ``random_phase``): pass a dedicated child generator if other components must
 not see their draws shift with the attack config.
+
+:meth:`ScriptedAttack.inject` is one compiled kernel (numba) over the members and links.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+import numba
 import numpy as np
 
 from rhpc_env.config import (
@@ -220,6 +223,13 @@ class ScriptedAttack:
         self.dims_mask = np.asarray(cfg.dims, dtype=float) > 0  # (2,)
         self.record_steps = max(1, round(cfg.record_s / dt_s))
         self.rate = covert_rate(cfg, detector) if cfg.kind == "covert" else np.zeros(2)
+        # the first attacked step: the first k with k * dt >= start_s (up to float rounding)
+        self._k_start = math.ceil((self.start_s - _T_EPS) / self.dt_s - 1e-9)
+        # exponential: |a| e^(b te) <= EXP_CAP <=> b te <= ln(EXP_CAP / |a|): the exponent is
+        # clipped there first, so that exp never overflows
+        self._log_cap = math.log(EXP_CAP / abs(cfg.a)) if cfg.kind == "exponential" else 0.0
+        has_cap = cfg.max_abs is not None and "max_abs" in KIND_PARAMS[cfg.kind]
+        self._cap = float(cfg.max_abs) if has_cap else math.inf  # |phi| <= cap (NaN stays)
 
     def reset(
         self, batch: int, n: int, rngs: Sequence[np.random.Generator] | None = None
@@ -277,42 +287,67 @@ class ScriptedAttack:
                 f"expected x_true_sent {shape} and compromised {shape[:3]}, "
                 f"got {x.shape} and {comp.shape}"
             )
-        k = np.broadcast_to(np.asarray(k, dtype=np.int64), (state.batch,))
-        t = np.broadcast_to(np.asarray(t, dtype=float), (state.batch,))
-        on = self.active(t)
-        if not on.any():
-            return state, np.zeros(shape)
-        k_start = math.ceil((self.start_s - _T_EPS) / self.dt_s - 1e-9)
-        n_since = np.maximum(k - k_start, 0)
-        te = np.maximum(0.0, t - self.start_s)[:, None, None, None]
+        k = np.asarray(k, dtype=np.int64)
+        t = np.asarray(t, dtype=float)
+        if k.shape != (state.batch,):
+            k = np.ascontiguousarray(np.broadcast_to(k, (state.batch,)))
+        if t.shape != (state.batch,):
+            t = np.ascontiguousarray(np.broadcast_to(t, (state.batch,)))
         cfg = self.cfg
-        kind = cfg.kind
-        if kind == "bias":
-            val = cfg.a * state.sign
-        elif kind == "ramp":
-            val = (cfg.a * te) * state.sign
-        elif kind == "sinusoid":
-            val = cfg.a * np.sin(2.0 * math.pi * cfg.freq_hz * te + state.phase)
-        elif kind == "exponential":
-            # |a| e^(b te) <= EXP_CAP  <=>  b te <= ln(EXP_CAP / |a|): clip the exponent first so
-            # that np.exp never overflows.
-            expo = np.minimum(cfg.b_per_s * te, math.log(EXP_CAP / abs(cfg.a)))
-            val = (cfg.a * np.exp(expo)) * state.sign
-        elif kind == "covert":
-            val = self.rate * (n_since + 1)[:, None, None, None] * state.sign
-        else:  # replay: record the first record_steps attacked steps, then loop them
-            assert state.buffer is not None
-            rows = np.arange(state.batch)
-            recording = on & (n_since < self.record_steps)
-            slot = np.where(recording, n_since, (n_since - self.record_steps) % self.record_steps)
-            state.buffer[rows[recording], slot[recording]] = x[recording]
-            replayed = state.buffer[rows, slot] - x
-            val = np.where(recording[:, None, None, None], 0.0, replayed)
-        if cfg.max_abs is not None and "max_abs" in KIND_PARAMS[kind]:
-            val = np.clip(val, -cfg.max_abs, cfg.max_abs)
-        mask = comp[..., None] & self.dims_mask & on[:, None, None, None]
-        phi = np.where(mask, val, 0.0)
+        kind = KINDS.index(cfg.kind)
+        phi = _inject_kernel(
+            kind, cfg.a, cfg.b_per_s, 2.0 * math.pi * cfg.freq_hz, self._log_cap, self._cap,
+            self.rate, self.record_steps, self.start_s, self._k_start, state.sign, state.phase,
+            state.buffer if state.buffer is not None else _NO_BUFFER, np.ascontiguousarray(x),
+            np.ascontiguousarray(comp), self.dims_mask, k, t)
         return state, phi
+
+
+KINDS: tuple[str, ...] = ("bias", "ramp", "sinusoid", "exponential", "covert", "replay")
+BIAS, RAMP, SINUSOID, EXPONENTIAL, COVERT, REPLAY = range(6)  # codes in the compiled kernel
+_NO_BUFFER = np.zeros((1, 1, 1, 1, 1))
+
+
+@numba.njit(cache=True)
+def _inject_kernel(kind, a, b_per_s, omega, log_cap, cap, rate, record_steps, start_s, k_start,
+                   sign, phase, buffer, x, comp, dims, k, t):  # pragma: no cover (compiled)
+    """phi (B, N, N, 2) of :meth:`ScriptedAttack.inject` (writes the replay recording)."""
+    b, n = comp.shape[0], comp.shape[1]
+    phi = np.zeros((b, n, n, 2))
+    for bb in range(b):
+        if not t[bb] + _T_EPS >= start_s:
+            continue  # beta = 0 before start_s
+        n_since = max(k[bb] - k_start, 0)
+        te = max(0.0, t[bb] - start_s)
+        magnitude = a * math.exp(min(b_per_s * te, log_cap)) if kind == EXPONENTIAL else 0.0
+        recording = n_since < record_steps
+        slot = n_since if recording else (n_since - record_steps) % record_steps
+        for i in range(n):
+            for j in range(n):
+                for m in range(2):
+                    s = sign[bb, i, j, m]
+                    if kind == BIAS:
+                        val = a * s
+                    elif kind == RAMP:
+                        val = (a * te) * s
+                    elif kind == SINUSOID:
+                        val = a * math.sin(omega * te + phase[bb, i, j, m])
+                    elif kind == EXPONENTIAL:
+                        val = magnitude * s
+                    elif kind == COVERT:
+                        val = rate[m] * (n_since + 1) * s
+                    elif recording:  # replay: record the true values, pass them unchanged
+                        buffer[bb, slot, i, j, m] = x[bb, i, j, m]
+                        val = 0.0
+                    else:  # then loop the recording
+                        val = buffer[bb, slot, i, j, m] - x[bb, i, j, m]
+                    if val < -cap:
+                        val = -cap
+                    if val > cap:
+                        val = cap
+                    if comp[bb, i, j] and dims[m]:
+                        phi[bb, i, j, m] = val
+    return phi
 
 
 def attack_from_scenario(cfg: ScenarioConfig) -> ScriptedAttack | None:

@@ -22,6 +22,8 @@ packet, so no residual) nothing alarms and the state (g, counter) is held, so a 
 resets nor advances a run. A non-finite residual (an injection of 1e12 overflows nothing, but inf
 or NaN may come in) counts as infinitely large: it alarms in chi-square and CUSUM, and because
 CUSUM resets on alarm the state stays finite.
+
+:func:`detect` is one compiled kernel (numba) over the links.
 """
 
 from __future__ import annotations
@@ -29,9 +31,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from rhpc_env.config import DetectorConfig
+from rhpc_env.control.attention import readonly
 
 ALARM_KINDS = ("chi2", "cusum", "attention")
 
@@ -51,6 +55,51 @@ class DetectorState:
     def zeros(cls, batch: int, n: int) -> DetectorState:
         """All-zero state (episode start)."""
         return cls(g=np.zeros((batch, n, n)), low_count=np.zeros((batch, n, n), dtype=np.int64))
+
+
+@numba.njit(cache=True)
+def _detect_kernel(g, low_count, r, fresh, adj, weights, std, chi2_threshold, drift,
+                   cusum_threshold, attention_threshold, attention_steps):  # pragma: no cover
+    """The detectors on links (R, P, Q): g, low_count, fresh (R, P, Q), r (R, P, Q, 2), adj
+    (Ra, P, Q) with Ra = 1 (shared) or R, weights (R, P, Q) or (0, 0, 0) for none. Returns the
+    new g and counts and the alarms (4, R, P, Q): chi2, cusum, attention, any."""
+    rows, n_p, n_q = g.shape
+    shared = adj.shape[0] == 1
+    use_weights = weights.size > 0
+    g_next = np.empty(g.shape)
+    count = np.empty(g.shape, dtype=np.int64)
+    alarms = np.zeros((4,) + g.shape, dtype=np.bool_)
+    for b in range(rows):
+        for i in range(n_p):
+            for j in range(n_q):
+                live = fresh[b, i, j] and adj[0 if shared else b, i, j]
+                z0 = r[b, i, j, 0] / std[0]
+                z1 = r[b, i, j, 1] / std[1]
+                z2 = z0 * z0 + z1 * z1  # overflow -> inf; inf - inf / NaN -> NaN
+                if not abs(z2) < np.inf:
+                    z2 = np.inf  # every non-finite statistic is "huge"
+                chi2 = live and z2 > chi2_threshold
+                gk = g[b, i, j]
+                if live:
+                    v = gk + math.sqrt(z2) - drift
+                    gk = 0.0 if 0.0 >= v else v  # max(0, v), NaN propagates
+                cusum = live and gk > cusum_threshold
+                g_next[b, i, j] = 0.0 if cusum else gk  # reset after an alarm (also clears inf)
+                c = low_count[b, i, j]
+                attention = False
+                if use_weights:
+                    if live:  # NaN counts as low
+                        c = c + 1 if not weights[b, i, j] >= attention_threshold else 0
+                    attention = live and c >= attention_steps
+                count[b, i, j] = c
+                alarms[0, b, i, j] = chi2
+                alarms[1, b, i, j] = cusum
+                alarms[2, b, i, j] = attention
+                alarms[3, b, i, j] = chi2 or cusum or attention
+    return g_next, count, alarms
+
+
+_NO_WEIGHTS = np.zeros((0, 0, 0))
 
 
 def detect(
@@ -73,41 +122,50 @@ def detect(
     union), all False off ``adj`` and on non-fresh links. The input state is not modified.
     """
     g = state.g
-    batch_shape = g.shape
+    shape = g.shape
     r = np.asarray(residual, dtype=float)
-    if r.shape != batch_shape + (2,):
-        raise ValueError(f"residual must be {batch_shape + (2,)}, got {r.shape}")
-    live = np.asarray(fresh, dtype=bool) & np.broadcast_to(np.asarray(adj, dtype=bool), batch_shape)
-    std = np.asarray(cfg.residual_std, dtype=float)
-    with np.errstate(over="ignore", invalid="ignore"):
-        z2 = np.sum((r / std) ** 2, axis=-1)  # overflow -> inf; inf - inf / NaN -> NaN
-    z2 = np.where(np.isfinite(z2), z2, np.inf)  # every non-finite statistic is "huge"
-    chi2 = live & (z2 > cfg.chi2_threshold)
-
-    norm = np.sqrt(z2)
-    with np.errstate(invalid="ignore"):
-        g_next = np.where(live, np.maximum(0.0, g + norm - cfg.cusum_drift), g)
-    cusum = live & (g_next > cfg.cusum_threshold)
-    g_next = np.where(cusum, 0.0, g_next)  # reset after an alarm (also clears inf)
-
+    if r.shape != shape + (2,):
+        raise ValueError(f"residual must be {shape + (2,)}, got {r.shape}")
     if weights is None:
-        low_count = state.low_count
-        attention = np.zeros(batch_shape, dtype=bool)
+        w = _NO_WEIGHTS
     else:
         w = np.asarray(weights, dtype=float)
-        if w.shape != batch_shape:
-            raise ValueError(f"weights must be {batch_shape}, got {w.shape}")
-        low = ~(w >= cfg.attention_threshold)  # NaN counts as low
-        low_count = np.where(live, np.where(low, state.low_count + 1, 0), state.low_count)
-        attention = live & (low_count >= cfg.attention_steps)
+        if w.shape != shape:
+            raise ValueError(f"weights must be {shape}, got {w.shape}")
+    fresh = np.asarray(fresh, dtype=bool)
+    adj = np.asarray(adj, dtype=bool)
+    if len(shape) != 3 or fresh.shape != shape or adj.shape not in (shape, shape[1:]):
+        # any other batch shape: flat links, fresh and adj broadcast
+        flat = (1, 1, -1)
+        state_g, state_count, r = (g.reshape(flat), state.low_count.reshape(flat),
+                                   r.reshape(flat + (2,)))
+        fresh, adj = (np.broadcast_to(a, shape).reshape(flat) for a in (fresh, adj))
+        w = w.reshape(flat) if w.size else w
+    else:  # the usual (B, N, N) links with adj (N, N) or (B, N, N)
+        state_g, state_count = g, state.low_count
+        adj = adj if adj.ndim == 3 else adj[None]
+    g_next, count, alarms = _detect_kernel(
+        np.ascontiguousarray(state_g), np.ascontiguousarray(state_count, dtype=np.int64),
+        np.ascontiguousarray(r), np.ascontiguousarray(fresh), readonly(np.ascontiguousarray(adj)),
+        np.ascontiguousarray(w), _std(cfg.residual_std), cfg.chi2_threshold, cfg.cusum_drift,
+        cfg.cusum_threshold, cfg.attention_threshold, cfg.attention_steps)
+    if g_next.shape != shape:
+        g_next, count, alarms = (g_next.reshape(shape), count.reshape(shape),
+                                 alarms.reshape((4,) + shape))
+    low_count = state.low_count if weights is None else count
+    return DetectorState(g=g_next, low_count=low_count), {
+        "chi2": alarms[0], "cusum": alarms[1], "attention": alarms[2], "any": alarms[3]}
 
-    alarms = {
-        "chi2": chi2,
-        "cusum": cusum,
-        "attention": attention,
-        "any": chi2 | cusum | attention,
-    }
-    return DetectorState(g=g_next, low_count=low_count), alarms
+
+_STD: dict[tuple[float, ...], np.ndarray] = {}
+
+
+def _std(residual_std: tuple[float, float]) -> np.ndarray:
+    """The (2,) float array of ``residual_std`` (cached per value: configs are immutable)."""
+    key = tuple(residual_std)
+    if key not in _STD:
+        _STD[key] = np.asarray(key, dtype=float)
+    return _STD[key]
 
 
 def chi2_sf(x: float | np.ndarray, dof: int = 2) -> float | np.ndarray:

@@ -26,6 +26,7 @@ Non-convergence (iteration cap, NaN) is reported per row in ``converged``; nothi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -180,19 +181,19 @@ def solve(
     warm = v_start is not None
     v0 = v_start if warm else np.empty((0, model.n_bus), dtype=complex)
     if batch < BLAS_BATCH:
-        out, mismatch, converged, iters = _zbus_loop(
+        *arrays, converged, iterations = _solve_loop(
             p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, v0, warm, model.dg_to_pq,
-            model.pq_buses, model.slack_bus, max(model.reference, 0), model.ybus, model.sn_mva,
+            model.pq_buses, model.slack_bus, model.reference, model.ybus, model.sn_mva,
             model.v_slack, model.z_ext, model.v_nl_ext, model.islanded, model.share_conj,
-            model.share_pq_total, model.tol_pu, model.max_iter)
-        iterations = int(iters.max())
+            model.share_pq_total, model.tol_pu, model.max_iter, model.share_p, model.share_q,
+            model.inv_droop_sum_mw_per_hz)
     else:
         out, mismatch, converged, iterations = _zbus_blas(
             model, p_set_mw + 1j * q_set_mvar, p_load_mw + 1j * q_load_mvar, v_start)
-    arrays = _result_arrays(
-        out, mismatch, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, model.pq_buses,
-        model.slack_bus, model.reference, model.v_slack, model.sn_mva, model.islanded,
-        model.share_p, model.share_q, model.inv_droop_sum_mw_per_hz)
+        arrays = _result_arrays(
+            out, mismatch, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, model.pq_buses,
+            model.slack_bus, model.reference, model.v_slack, model.sn_mva, model.islanded,
+            model.share_p, model.share_q, model.inv_droop_sum_mw_per_hz)
     return PowerFlowResult(*arrays, p_load_mw=p_load_mw, q_load_mvar=q_load_mvar,
                            converged=converged, iterations=iterations)
 
@@ -222,18 +223,66 @@ def _zbus_blas(
     tol = model.tol_pu
     iterations = 0
     prev = out
+    converged = np.isfinite(out).all(-1)  # max_iter = 0: |out - out| < tol where finite
+    cur = np.empty((len(out), n_pq), dtype=complex)
     with np.errstate(all="ignore"):
         for iterations in range(1, model.max_iter + 1):  # noqa: B007 (the count is reported)
             prev = out
-            out = (cs / np.conj(out[:, :n_pq])) @ model.z_ext
-            out += model.v_nl_ext
+            _divide_conj(cs, out, cur)  # cs / conj(V_L), bit for bit as numpy divides
+            out = cur @ model.z_ext
+            converged = _add_and_compare(out, model.v_nl_ext, prev, tol)
             if model.islanded:
                 mismatch = _islanded_mismatch(model, out, mismatch, offset)
                 cs = cs_fixed + mismatch @ model.share_conj
-            if np.abs(out - prev).max() < tol:
+            if converged.all():
                 break
-        converged = np.abs(out - prev).max(-1) < tol  # NaN rows compare False
     return out, mismatch, converged, iterations
+
+
+@numba.njit(cache=True)
+def _divide_conj(cs, out, cur):  # pragma: no cover (compiled)
+    """cur = cs / conj(out[:, :n_pq]) with numpy's complex division (Smith's algorithm, the
+    reciprocal of the scaled denominator), so that the result is numpy's bit for bit."""
+    for b in range(cur.shape[0]):
+        for k in range(cur.shape[1]):
+            ar, ai = cs[b, k].real, cs[b, k].imag
+            br, bi = out[b, k].real, -out[b, k].imag
+            if abs(br) >= abs(bi):
+                if br == 0 and bi == 0:
+                    cur[b, k] = complex(ar / abs(br), ai / abs(br))
+                else:
+                    rat = bi / br
+                    scl = 1.0 / (br + bi * rat)
+                    cur[b, k] = complex((ar + ai * rat) * scl, (ai - ar * rat) * scl)
+            else:
+                rat = br / bi
+                scl = 1.0 / (bi + br * rat)
+                cur[b, k] = complex((ar * rat + ai) * scl, (ai * rat - ar) * scl)
+
+
+@numba.njit(cache=True)
+def _add_and_compare(out, v_nl_ext, prev, tol):  # pragma: no cover (compiled)
+    """out += v_nl_ext in place; returns per row whether max_j |out - prev| < tol (NaN: False).
+
+    The same decision as ``np.abs(out - prev).max(-1) < tol``: |d| is compared through |d|^2
+    where that is unambiguous (away from tol^2 by far more than its rounding) and by hypot
+    (np.abs) where it is close."""
+    rows, cols = out.shape
+    below = np.empty(rows, dtype=np.bool_)
+    fast = 1e-150 < tol < 1e150  # tol^2 neither under- nor overflows
+    lo, hi = tol * tol * (1.0 - 1e-9), tol * tol * (1.0 + 1e-9)
+    for b in range(rows):
+        ok = True
+        for j in range(cols):
+            o = out[b, j] + v_nl_ext[j]
+            out[b, j] = o
+            dr, di = o.real - prev[b, j].real, o.imag - prev[b, j].imag
+            if ok:
+                sq = dr * dr + di * di
+                if not (fast and sq < lo):
+                    ok = (not (fast and sq > hi)) and math.hypot(dr, di) < tol
+        below[b] = ok
+    return below
 
 
 def _islanded_mismatch(
@@ -246,6 +295,33 @@ def _islanded_mismatch(
     """
     s_slack = np.conj(out[:, -1]) + offset
     return s_slack.view(np.float64).reshape(-1, 2) + mismatch * model.share_pq_total
+
+
+@numba.njit(cache=True)
+def _step_below(d_re, d_im, d_p, d_q, islanded, tol) -> bool:  # pragma: no cover (compiled)
+    """Whether a row has converged: max(max_j |d_j|, |d_p|, |d_q|) < tol for the voltage
+    updates d_j = d_re + i d_im and (islanded) the mismatch updates, NaN as the running maximum
+    below treats it. Where every update is finite, |d_j| is compared through |d_j|^2 when that
+    is far (relative 1e-9) from tol^2, so that hypot runs only on the ambiguous ones."""
+    n = d_re.shape[0]
+    finite = abs(d_p) < np.inf and abs(d_q) < np.inf
+    for j in range(n):
+        finite = finite and abs(d_re[j]) < np.inf and abs(d_im[j]) < np.inf
+    if finite and 1e-150 < tol < 1e150:  # tol^2 neither under- nor overflows
+        lo, hi = tol * tol * (1.0 - 1e-9), tol * tol * (1.0 + 1e-9)
+        for j in range(n):
+            sq = d_re[j] * d_re[j] + d_im[j] * d_im[j]
+            if sq > hi or (sq >= lo and not math.hypot(d_re[j], d_im[j]) < tol):
+                return False
+        return not islanded or (d_p < tol and d_q < tol)
+    step = 0.0  # the running maximum, as written (a NaN is kept only if nothing follows it)
+    for j in range(n):
+        d = math.hypot(d_re[j], d_im[j])
+        if not d <= step:
+            step = d
+    if islanded:
+        step = max(step, d_p, d_q)
+    return step < tol
 
 
 @numba.njit(cache=True)
@@ -262,7 +338,9 @@ def _zbus_loop(p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack,
     cs_fixed = np.empty(n_pq, dtype=np.complex128)
     cs = np.empty(n_pq, dtype=np.complex128)
     cur = np.empty(n_pq, dtype=np.complex128)
-    new = np.empty(n_pq + 1, dtype=np.complex128)
+    z_re, z_im = np.ascontiguousarray(z_ext.real), np.ascontiguousarray(z_ext.imag)
+    new_re, new_im = np.empty(n_pq + 1), np.empty(n_pq + 1)
+    d_re, d_im = np.empty(n_pq + 1), np.empty(n_pq + 1)
     for b in range(batch):
         for k in range(n_pq):
             s = -(p_load[b, pq[k]] + 1j * q_load[b, pq[k]]) / base
@@ -293,33 +371,51 @@ def _zbus_loop(p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack,
         for it in range(max_iter):
             for k in range(n_pq):
                 cur[k] = cs[k] / np.conj(out[b, k])
+            # new = v_nl_ext + sum_k cur_k z_ext[k] in real arithmetic (the same products and
+            # sums as the complex ones, in the same order; the compiler vectorises them)
             for j in range(n_pq + 1):
-                new[j] = v_nl_ext[j]
+                new_re[j] = v_nl_ext[j].real
+                new_im[j] = v_nl_ext[j].imag
             for k in range(n_pq):
-                c = cur[k]
+                cr, ci = cur[k].real, cur[k].imag
                 for j in range(n_pq + 1):
-                    new[j] += c * z_ext[k, j]
-            step = 0.0
+                    new_re[j] += cr * z_re[k, j] - ci * z_im[k, j]
+                    new_im[j] += cr * z_im[k, j] + ci * z_re[k, j]
             for j in range(n_pq + 1):
-                d = abs(new[j] - out[b, j])
-                if not d <= step:  # also catches NaN
-                    step = d
-                out[b, j] = new[j]
+                d_re[j] = new_re[j] - out[b, j].real
+                d_im[j] = new_im[j] - out[b, j].imag
+                out[b, j] = complex(new_re[j], new_im[j])
+            d_p = d_q = 0.0
             if islanded:
-                s = np.conj(new[n_pq]) + offset
+                s = np.conj(out[b, n_pq]) + offset
                 new_p = s.real + m_p * share_total[0]
                 new_q = s.imag + m_q * share_total[1]
-                step = max(step, abs(new_p - m_p), abs(new_q - m_q))
+                d_p, d_q = abs(new_p - m_p), abs(new_q - m_q)
                 m_p, m_q = new_p, new_q
                 for k in range(n_pq):
                     cs[k] = cs_fixed[k] + m_p * share_conj[0, k] + m_q * share_conj[1, k]
+            done = _step_below(d_re, d_im, d_p, d_q, islanded, tol)
             iterations[b] = it + 1
-            if step < tol:
+            if done:
                 converged[b] = True
                 break
         mismatch[b, 0] = m_p
         mismatch[b, 1] = m_q
     return out, mismatch, converged, iterations
+
+
+@numba.njit(cache=True)
+def _solve_loop(p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack, ref, ybus, base,
+                v_slack, z_ext, v_nl_ext, islanded, share_conj, share_total, tol, max_iter,
+                share_p, share_q, inv_droop_sum):  # pragma: no cover (compiled)
+    """:func:`_zbus_loop` and :func:`_result_arrays` in one call (small batches: every call
+    from Python costs): the result arrays, converged and the most iterations of a row."""
+    out, mismatch, converged, iterations = _zbus_loop(
+        p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack, max(ref, 0), ybus,
+        base, v_slack, z_ext, v_nl_ext, islanded, share_conj, share_total, tol, max_iter)
+    arrays = _result_arrays(out, mismatch, p_load, q_load, p_set, q_set, pq, slack, ref,
+                            v_slack, base, islanded, share_p, share_q, inv_droop_sum)
+    return arrays + (converged, iterations.max())
 
 
 @numba.njit(cache=True)
