@@ -1,5 +1,4 @@
-"""Benchmarks: ``python -m rhpc_env.bench powerflow [--json]`` and ``python -m rhpc_env.bench core
-[--json]``.
+"""Benchmarks: ``python -m rhpc_env.bench powerflow|core|env [--json]``, measured side by side.
 
 ``powerflow``: two sets of 1,000 operating points per mode, each solved by ``pandapower.runpp``
 (the reference, with numba as installed beside it) and by our Z-bus solver:
@@ -19,6 +18,15 @@ env passes them) at B = 2 (the PettingZoo env and its attack-free twin) and B = 
 envs and their twins), with the hold and the LSTM predictor, on one BLAS thread: the median over
 consecutive steps after a warm-up (which also compiles the kernels). ``--json`` prints
 ``{"hold": {"b2_us": ..., "b512_us": ..., "b512_us_per_row": ...}, "lstm": {...}}``.
+
+``env``: the full islanded env (attention, LSTM predictor, detectors, attack-free twin, power
+flow) stepped through the PettingZoo parallel API with both agents acting (random actions),
+against the same step with ``pp.runpp`` run on every power flow's injections, as
+pandapower-based environments do each step (the fast solution still drives the step, so the
+baseline is our step plus runpp: conservative by ~1 %), and the vector env at B = 256
+(``gymnasium.make_vec``, the attacker's view). Prints a breakdown of the single step (power
+flow, protocol, cyber layer, API wrappers; cProfile shares) and, with ``--json``,
+``steps_per_s_single``, ``speedup_vs_pandapower_step``, ``env_steps_per_s_vec256``.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import dataclasses
 import json
 import time
 import warnings
+from collections.abc import Callable
 
 import numpy as np
 from threadpoolctl import threadpool_limits
@@ -245,6 +254,132 @@ def _print_core(rows: dict) -> None:
     print("targets: B=2 <= ~80 us, B=512 <= ~4 ms (8 us per row)")
 
 
+ENV_SECTIONS = {
+    "power flow": ("rhpc_env/grid/powerflow.py", "solve"),
+    "protocol": [("rhpc_env/control/attention.py", "update"),
+                 ("rhpc_env/control/attention.py", "attention_weights"),
+                 ("rhpc_env/control/protocols.py", "step"),
+                 ("rhpc_env/control/protocols.py", "activation"),
+                 ("rhpc_env/control/protocols.py", "reference_update")],
+    "cyber layer": [("rhpc_env/cyber/detectors.py", "detect"),
+                    ("rhpc_env/control/predictor.py", "update"),
+                    ("rhpc_env/envs/suite.py", "inject")],
+}
+
+
+def _parallel_rollout(env, steps: int, rng: np.random.Generator) -> float:
+    """Seconds per ``env.step`` over ``steps`` steps of random actions (resets not timed)."""
+    spaces = {a: env.action_space(a) for a in env.possible_agents}
+    actions = [{a: rng.uniform(-1, 1, s.shape).astype(np.float32) for a, s in spaces.items()}
+               for _ in range(64)]
+    env.reset(seed=int(rng.integers(1 << 31)))
+    total = 0.0
+    for k in range(steps):
+        start = time.perf_counter()
+        _, _, term, trunc, _ = env.step(actions[k % 64])
+        total += time.perf_counter() - start
+        if any(term.values()) or any(trunc.values()):
+            env.reset(seed=int(rng.integers(1 << 31)))
+    return total / steps
+
+
+def _breakdown(env, steps: int, rng: np.random.Generator) -> dict[str, float]:
+    """Shares of an env step spent in each part (cProfile cumulative times; channel and the
+    sim's own bookkeeping go to the cyber layer, everything outside ``sim.step`` to the API)."""
+    import cProfile
+    import pstats
+
+    profiler = cProfile.Profile()
+    profiler.enable()
+    _parallel_rollout(env, steps, rng)
+    profiler.disable()
+    stats = pstats.Stats(profiler).stats
+    def cum(file: str, name: str) -> float:
+        return sum(v[3] for (f, _, fn), v in stats.items() if f.endswith(file) and fn == name)
+    env_step = cum("rhpc_env/envs/parallel.py", "step")
+    sim_step = cum("rhpc_env/sim.py", "step")
+    parts = {"power flow": cum(*ENV_SECTIONS["power flow"]),
+             "protocol": sum(cum(f, n) for f, n in ENV_SECTIONS["protocol"])}
+    parts["cyber layer"] = max(sim_step - parts["power flow"] - parts["protocol"], 0.0)
+    parts["API wrappers"] = max(env_step - sim_step, 0.0)
+    total = sum(parts.values())
+    return {k: v / total for k, v in parts.items()}
+
+
+def _runpp_solver(cfg: ScenarioConfig) -> Callable:
+    """``powerflow.solve`` that also runs ``pp.runpp`` on every row's injections, as a
+    pandapower-based env would each step (the fast solution keeps the semantics)."""
+    from rhpc_env.grid import powerflow
+
+    net = make_net(cfg)
+    ref = cfg.reference_index
+    fast = powerflow.solve
+
+    def solve(model, p_load, q_load, p_set, q_set, v_start=None):
+        ours = fast(model, p_load, q_load, p_set, q_set, v_start)
+        for row in range(len(p_load)):
+            write_injections(net, cfg, p_load, q_load, p_set, q_set, ours, row)
+            runpp_reference(net, cfg, (p_set[row, ref], q_set[row, ref]))
+        return ours
+
+    return solve
+
+
+def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
+              seed: int = 0) -> dict:
+    """Single-env steps/s (PettingZoo parallel API, both agents, twin, LSTM, detectors), the
+    same step with ``pp.runpp`` per power flow, and env-steps/s of the vector env at B = 256."""
+    import gymnasium
+
+    import rhpc_env
+    from rhpc_env import sim
+
+    rng = np.random.default_rng(seed)
+    env = rhpc_env.parallel_env("islanded")
+    _parallel_rollout(env, 200, rng)  # warm-up: compiled kernels, caches
+    single_s = _parallel_rollout(env, steps, rng)
+    shares = _breakdown(env, min(steps, 1000), rng)
+    cfg = env.unwrapped.core.cfg if hasattr(env, "unwrapped") else env.core.cfg
+    original = sim.solve
+    sim.solve = _runpp_solver(cfg)
+    try:
+        baseline_s = _parallel_rollout(env, baseline_steps, rng)
+    finally:
+        sim.solve = original
+    vec = gymnasium.make_vec("RHPC-Islanded-v0", num_envs=256,
+                             vectorization_mode="vector_entry_point")
+    vec.reset(seed=seed)
+    acts = rng.uniform(-1, 1, (8,) + vec.action_space.shape).astype(np.float32)
+    for k in range(10):
+        vec.step(acts[k % 8])
+    start = time.perf_counter()
+    for k in range(vec_steps):
+        vec.step(acts[k % 8])
+    vec_s = (time.perf_counter() - start) / vec_steps
+    vec.close()
+    return {
+        "steps_per_s_single": 1.0 / single_s,
+        "speedup_vs_pandapower_step": baseline_s / single_s,
+        "env_steps_per_s_vec256": 256 / vec_s,
+        "single_step_us": single_s * 1e6,
+        "pandapower_step_us": baseline_s * 1e6,
+        "breakdown": shares,
+    }
+
+
+def _print_env(r: dict) -> None:
+    print("Islanded env, PettingZoo parallel API, both agents acting, attack-free twin, LSTM, "
+          "detectors; one BLAS thread")
+    print(f"  single env step          {r['single_step_us']:9.1f} us  "
+          f"({r['steps_per_s_single']:,.0f} steps/s; target >= 5,000)")
+    print(f"  same step with pp.runpp  {r['pandapower_step_us']:9.1f} us  "
+          f"(speedup {r['speedup_vs_pandapower_step']:,.0f}x; target >= 100)")
+    print(f"  vector env, B = 256      {r['env_steps_per_s_vec256']:,.0f} env-steps/s "
+          "(target >= 50,000)")
+    print("  breakdown of a single step: " + ", ".join(
+        f"{k} {v:.0%}" for k, v in r["breakdown"].items()))
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m rhpc_env.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -256,6 +391,10 @@ def main(argv: list[str] | None = None) -> None:
     core = sub.add_parser("core", help="microseconds per simulator core step (B = 2, 512)")
     core.add_argument("--repeats", type=int, default=3, help="best of this many medians")
     core.add_argument("--json", action="store_true", help="print one JSON object")
+    env = sub.add_parser("env", help="the full env step against a pandapower-per-step step")
+    env.add_argument("--steps", type=int, default=3000, help="timed single-env steps")
+    env.add_argument("--seed", type=int, default=0)
+    env.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message=".*numba.*")
     threadpool_limits(1)  # one core, as the targets are stated; no BLAS thread contention
@@ -271,6 +410,12 @@ def main(argv: list[str] | None = None) -> None:
             print(json.dumps(rows))
         else:
             _print_core(rows)
+    else:
+        result = bench_env(args.steps, seed=args.seed)
+        if args.json:
+            print(json.dumps(result))
+        else:
+            _print_env(result)
 
 
 if __name__ == "__main__":

@@ -425,6 +425,9 @@ def validate(cfg: ScenarioConfig) -> None:
            f"allowed range is [1, 10000], got {pf.max_iter}")
     _validate_control(cfg)
     _validate_cyber(cfg)
+    from rhpc_env.cyber.graph import build_graph  # the graph module imports this one
+
+    build_graph(cfg)  # Assumption 2: a ConfigError naming the unreachable DG
 
 
 def _validate_control(cfg: ScenarioConfig) -> None:

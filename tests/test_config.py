@@ -179,3 +179,9 @@ def test_random_configs_load_or_raise_config_error(raw, edits):
     except ConfigError:
         return
     assert cfg.dt_s > 0 and cfg.n_dg >= 1
+
+
+def test_graph_violating_assumption2_fails_at_load(raw):
+    def edit(d):  # DG5 (a GFL) talks to nobody
+        d["comm"] = {"edges": [["DG1", "DG2"], ["DG2", "DG3"], ["DG3", "DG4"], ["DG1", "DG3"]]}
+    expect_error(raw, edit, "comm.edges", "DG5", "Assumption 2")
