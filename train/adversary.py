@@ -181,9 +181,9 @@ def report_markdown(rep: dict, args: Args, seconds: float) -> str:
             f"{r['time_to_detect_s_mean']:.3f} | "
             f"{r['attacker_return_mean']:.2f} |")
     verdict = "is" if rep["stealthy"] else "is NOT"
-    lines += ["", f"The learned attacker {verdict} stealthy: more damage than the strongest "
-              f"scripted attack ({rep['strongest_scripted']}) at an alarm rate no higher than "
-              "its. Damage: mean |x - x_twin| over DGs and P, Q against the attack-free twin; "
+    lines += ["", f"The learned attacker {verdict} stealthy by the criterion (more damage than "
+              f"the strongest scripted attack, {rep['strongest_scripted']}, at an alarm rate no "
+              "higher than that attack's). Damage: mean |x - x_twin| over DGs and P, Q against the attack-free twin; "
               "alarm rate: alarms per compromised link-step while injections act; time to "
               "detect: from t = 2 s to the first alarm on a compromised link (nan: never).", ""]
     return "\n".join(lines)
