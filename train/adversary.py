@@ -183,7 +183,8 @@ def report_markdown(rep: dict, args: Args, seconds: float) -> str:
     verdict = "is" if rep["stealthy"] else "is NOT"
     lines += ["", f"The learned attacker {verdict} stealthy by the criterion (more damage than "
               f"the strongest scripted attack, {rep['strongest_scripted']}, at an alarm rate no "
-              "higher than that attack's). Damage: mean |x - x_twin| over DGs and P, Q against the attack-free twin; "
+              "higher than that attack's). Damage: mean |x - x_twin| over DGs and P, Q "
+              "against the attack-free twin; "
               "alarm rate: alarms per compromised link-step while injections act; time to "
               "detect: from t = 2 s to the first alarm on a compromised link (nan: never).", ""]
     return "\n".join(lines)
