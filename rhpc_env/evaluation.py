@@ -189,8 +189,3 @@ def summarise(result: dict[str, np.ndarray]) -> dict[str, float]:
         out[f"{key}_std"] = float(finite.std()) if some else float("nan")
         out[f"{key}_median"] = float(np.median(finite)) if some else float("nan")
     return out
-
-
-def model_label(path: str | Path) -> str:
-    """A short label for a trained model file."""
-    return f"learned:{Path(path).stem}"

@@ -150,11 +150,6 @@ def build_feeder(cfg: ScenarioConfig) -> FeederModel:
     )
 
 
-def flat_start(model: FeederModel, batch: int) -> np.ndarray:
-    """(B, n_bus) complex flat-start voltages (slack voltage everywhere)."""
-    return np.full((batch, model.n_bus), model.v_slack, dtype=complex)
-
-
 BLAS_BATCH = 24  # from this batch size on, the numpy/BLAS iteration beats the compiled loop
 
 
