@@ -339,6 +339,17 @@ def test_fixed_and_drawn_links():
     sl = fixed.core.obs_indices("attacker")
     obs, _ = fixed.reset(seed=0)
     np.testing.assert_array_equal(obs["attacker"][sl["valid"]], [1, 0, 0])
+    # the duplicate slot's action is ignored: it does not overwrite the first slot's injection
+    a = np.array([0.5, -0.5, 1.0, 1.0, -1.0, -1.0], dtype=np.float32)
+    delivered = 0
+    for k in range(STEPS):
+        _, _, _, _, info = fixed.step({"attacker": a, "defender": np.zeros(3, np.float32)})
+        phi = info["attacker"]["phi"]
+        if k >= round(0.2 / 0.01) and np.abs(phi[1, 0]).max() > 0:
+            np.testing.assert_array_equal(phi[1, 0], [0.5, -0.5])
+            delivered += 1
+        assert np.abs(phi).sum() == np.abs(phi[1, 0]).sum()
+    assert delivered > 10
     drawn = [par_env(), par_env()]
     comps = []
     for seed, env in zip((0, 1), drawn, strict=True):

@@ -21,8 +21,10 @@ losses, compromised links, attack signs/phases). Nothing reads global numpy or t
 one seed gives one trajectory alone or in a batch (to the power flow's tolerance, ~1e-9: a
 batch iterates until its slowest row converges). Per-env restarts use ``sim.reset_members``.
 
-Performance. One step is one ``sim.step`` on the whole batch plus whole-batch numpy for
-actions, observations, rewards and info (no Python loop over the batch). BLAS is limited to one
+Performance. One step is one ``sim.step`` on the whole batch plus a compiled kernel each for
+the attacker's injection, the defender's sigma, the rewards and each role's observation
+(:mod:`rhpc_env.envs.kernels`, numpy's arithmetic bit for bit; no Python loop over the batch;
+numpy's per-call overhead made those ~200 us of a B = 1 step). BLAS is limited to one
 thread inside ``reset``/``step`` (``blas_threads``; restored afterwards): OpenBLAS' threaded
 complex matmul on the power flow's small matrices is ~100x slower than the single-threaded one.
 """
@@ -45,6 +47,7 @@ from gymnasium.utils import seeding
 from rhpc_env import sim
 from rhpc_env.config import ScenarioConfig, load_config
 from rhpc_env.control import attention as att
+from rhpc_env.envs import kernels
 from rhpc_env.envs.suite import NONE, AttackSuite, resolve_attack_names
 from rhpc_env.grid.powerflow import PowerFlowResult
 
@@ -190,8 +193,9 @@ def sigma_to_action(sigma: np.ndarray, sigma_ref: np.ndarray, sigma_max: float) 
     return np.clip(np.where(s <= ref, low, high), -1.0, 1.0)
 
 
-def clean_action(action: Any, batch: int, size: int, role: str) -> np.ndarray:
-    """(batch, size) float64 action: NaN -> 0, +-inf and out-of-range values clipped to [-1, 1].
+def flat_action(action: Any, batch: int, size: int, role: str) -> np.ndarray:
+    """``action`` as a flat float64 array of batch * size values (the step's kernels clean it:
+    NaN -> 0, +-inf and out-of-range values clipped to [-1, 1]).
 
     A wrong number of elements raises ValueError (it is a programming error, not physics).
     """
@@ -201,9 +205,7 @@ def clean_action(action: Any, batch: int, size: int, role: str) -> np.ndarray:
             f"{role} action must have {size} values per environment "
             f"({batch} environment(s)), got shape {a.shape}"
         )
-    a = np.where(a == a, a.reshape(batch, size), 0.0)  # NaN -> 0
-    np.maximum(a, -1.0, out=a)
-    return np.minimum(a, 1.0, out=a)
+    return np.ascontiguousarray(a.reshape(-1))
 
 
 @dataclass
@@ -368,13 +370,14 @@ class RHPCCore:
         self.def_dim = 3 * n if options.sigma_per_node else 3
         self._build_spaces()
         self._inv_std = 1.0 / np.asarray(cfg.detectors.residual_std, dtype=float)
+        self._sigma_ref_flat = np.ascontiguousarray(
+            np.tile(self.sigma_ref, n) if options.sigma_per_node else self.sigma_ref)
         self._dg_bus = np.broadcast_to(params.feeder.dg_bus, (b, n))
         self._inj = np.zeros((self.R, n, n, 2)) if self.attacker_learns else None
 
         self.rngs: list[np.random.Generator | None] = [None] * b
         self.state: sim.SimState | None = None
         self._kind = np.zeros(b, dtype=np.int64)
-        self._table: np.ndarray | None = None
 
     # ----------------------------------------------------------------------------------------
     # spaces
@@ -565,7 +568,6 @@ class RHPCCore:
             phi=np.zeros((b, n, n, 2)),
         )
         zero_terms = self._zero_terms()
-        self._table = None
         if full:
             self._src = fresh
             self.terms = zero_terms
@@ -598,47 +600,35 @@ class RHPCCore:
         """
         if self.state is None:
             raise RuntimeError("call reset() before step()")
-        b, s, opt = self.B, self.S, self.options
+        b, opt = self.B, self.options
         active = self.injection_active()
         injection = None
         if self.attacker_learns:
-            a = clean_action(attacker_action, b, self.att_dim, "attacker").reshape(b, s, 2)
-            on = active[:, None, None] & self.slot_valid[:, :, None]
-            if opt.rate_form:
-                new = np.minimum(np.maximum(self._phi + opt.phi_max * a, -PHI_CAP), PHI_CAP)
-                phi = np.where(on, new, self._phi)
-            else:
-                phi = np.where(on, opt.phi_max * a, 0.0)
-            self._phi = phi
             injection = self._inj
-            injection.fill(0.0)
-            injection.reshape(-1, 2)[self._slot_flat] = phi
+            kernels.attacker_injection(
+                flat_action(attacker_action, b, self.att_dim, "attacker"), active,
+                self.slot_valid, self.slot_recv, self.slot_send, opt.rate_form,
+                float(opt.phi_max), PHI_CAP, self._phi, injection)
         sigma = None
         if self.defender_learns:
-            a = clean_action(defender_action, b, self.def_dim, "defender")
-            shape = (b, self.N, 3) if opt.sigma_per_node else (b, 3)
-            sigma = action_to_sigma(a.reshape(shape), self.sigma_ref, opt.sigma_max)
-            if self.twin:
-                sigma = np.concatenate([sigma, sigma])
+            sigma = kernels.defender_sigma(
+                flat_action(defender_action, b, self.def_dim, "defender"),
+                self._sigma_ref_flat, float(opt.sigma_max), self.R)
+            if opt.sigma_per_node:
+                sigma = sigma.reshape(self.R, self.N, 3)
         with self._blas:
             state, info = sim.step(self.params, self.state, injection=injection, sigma=sigma)
         self.state = state
         al = info.alarms
-        self._table = None
         src = self._src = _Source(
             fresh=info.fresh[:b], used=info.used[:b], residual=info.residual[:b],
             weights=info.attention_weights[:b], chi2=al["chi2"][:b], cusum=al["cusum"][:b],
             attention=al["attention"][:b], any=al["any"][:b], phi=info.phi[:b],
         )
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            if self.attacker_learns:
-                fi = self._slot_flat
-                fs = src.fresh.reshape(-1)[fi][..., None]
-                used = src.used.reshape(-1, 2)[fi]
-                self._seen_true = np.where(fs, used - src.phi.reshape(-1, 2)[fi],
-                                           self._seen_true)
-                self._seen_recv = np.where(fs, used, self._seen_recv)
-            rewards = self._rewards(active)
+        if self.attacker_learns:
+            kernels.update_seen(src.fresh, src.used, src.phi, self.slot_recv, self.slot_send,
+                                self._seen_true, self._seen_recv)
+        rewards = self._rewards(active)
         return rewards, ~state.alive[:b], state.k[:b] >= self.T
 
     def _attack_on(self, active: np.ndarray) -> np.ndarray:
@@ -651,117 +641,47 @@ class RHPCCore:
     def _rewards(self, active: np.ndarray) -> dict[str, np.ndarray]:
         """Rewards of the step just taken; the terms go to ``self.terms`` (see the spec).
 
-        band and tracking are the one-step versions of :func:`rhpc_env.metrics.spread` (mean
-        over P and Q; 0 with no active DG) and :func:`rhpc_env.metrics.reference_tracking_error`
-        over the active DGs, written out here to keep the step cheap (a test checks they agree).
+        One kernel (:func:`rhpc_env.envs.kernels.rewards`): band and tracking are the one-step
+        versions of :func:`rhpc_env.metrics.spread` (mean over P and Q; 0 with no active DG) and
+        :func:`rhpc_env.metrics.reference_tracking_error` over the active DGs (a test checks
+        they agree); every non-negative term is clipped to [0, TERM_CLIP] (NaN -> TERM_CLIP), and
+        a failed power flow gives every physical term TERM_CLIP.
         """
-        b, st, opt = self.B, self.state, self.options
-        x = st.x[:b]
-        on = st.act[:b] > 0.5  # (B, N, 2) active (unsaturated) DGs
-        learns = self.attacker_learns
-        parts = np.empty((5 if learns else 3, b))  # band, tracking, freq[, damage, energy]
-        hi = np.where(on, x, -np.inf).max(axis=1)
-        lo = np.where(on, x, np.inf).min(axis=1)
-        np.maximum(hi - lo, 0.0).sum(axis=1, out=parts[0])  # no active DG: -inf -> 0
-        parts[0] *= 0.5
-        err = np.abs(x - st.ref[:b, None, :]) * on
-        np.divide(err.sum(axis=(1, 2)), np.maximum(np.count_nonzero(on, axis=(1, 2)), 1),
-                  out=parts[1])
-        np.multiply(np.abs(st.grid.freq_dev_hz[:b]), 1.0 / opt.freq_scale_hz, out=parts[2])
+        st, opt, learns = self.state, self.options, self.attacker_learns
+        terms, rewards = kernels.rewards(
+            st.x, st.act, st.ref, st.grid.freq_dev_hz, st.alive, st.compromised[: self.B],
+            self._src.any, self._attack_on(active), learns, self._phi, self._n_valid,
+            1.0 / opt.freq_scale_hz, 1.0 / opt.phi_max**2, TERM_CLIP, float(opt.lambda_alarm),
+            float(opt.energy_cost), float(opt.false_alarm_cost))
+        names = ("band", "tracking", "freq", "false_alarms")
+        self.terms = dict(zip(names, terms[:4], strict=True))
+        out = {"defender": rewards[0]}
         if learns:
-            np.multiply(np.abs(x - st.x[b:]).sum(axis=(1, 2)), 0.5 / self.N, out=parts[3])
-            np.divide(np.square(self._phi).sum(axis=(1, 2)) * (1.0 / opt.phi_max**2),
-                      self._n_valid, out=parts[4])
-        np.copyto(parts, TERM_CLIP, where=parts != parts)  # NaN -> TERM_CLIP
-        np.minimum(np.maximum(parts, 0.0, out=parts), TERM_CLIP, out=parts)
-        dead = ~st.alive[:b]
-        if dead.any():  # a failed power flow: the worst value of every physical term
-            parts[: 4 if learns else 3, dead] = TERM_CLIP
-        attacked = st.compromised[:b] & self._attack_on(active)[:, None, None]
-        alarms = self._src.any
-        false_alarms = np.count_nonzero(alarms & ~attacked, axis=(1, 2)).astype(float)
-        terms = {"band": parts[0], "tracking": parts[1], "freq": parts[2],
-                 "false_alarms": false_alarms}
-        rewards = {"defender": -(parts[0] + parts[1] + parts[2])
-                   - opt.false_alarm_cost * false_alarms}
-        if learns:
-            own = np.count_nonzero(alarms & attacked, axis=(1, 2)).astype(float)
-            terms.update(damage=parts[3], own_alarms=own, energy=parts[4])
-            rewards["attacker"] = parts[3] - opt.lambda_alarm * own - opt.energy_cost * parts[4]
-        self.terms = terms
-        return rewards
+            self.terms.update(damage=terms[4], own_alarms=terms[5], energy=terms[6])
+            out["attacker"] = rewards[1]
+        return out
 
     # ----------------------------------------------------------------------------------------
     # observations and info
 
     def observe(self, role: str) -> np.ndarray:
-        """(B, dim) float32 observation of ``role`` for every env (a new array)."""
-        with np.errstate(over="ignore", invalid="ignore"):
-            buf = self._observe_attacker() if role == "attacker" else self._observe_defender()
+        """(B, dim) float32 observation of ``role`` for every env (a new array): the features
+        of the spec, clipped to the observation space's bounds, NaN -> 0 (one kernel each,
+        :mod:`rhpc_env.envs.kernels`)."""
+        b, st, src, opt = self.B, self.state, self._src, self.options
         low, high = self._bounds[role]
-        np.maximum(buf, low, out=buf)  # NaN stays NaN here ...
-        np.minimum(buf, high, out=buf)
-        np.copyto(buf, 0.0, where=buf != buf)  # ... and becomes 0
-        return buf.astype(np.float32)
-
-    def _link_table(self) -> np.ndarray:
-        """(B * N * N, 7) the LINK_FIELDS of every link of the last step (cached per step)."""
-        if self._table is not None:
-            return self._table
-        b, nn, src = self.B, self.N * self.N, self._src
-        t = np.empty((b, nn, len(LINK_FIELDS)))
-        t[:, :, 0] = src.fresh.reshape(b, nn)
-        z = src.residual.reshape(b, nn, 2) * self._inv_std
-        t[:, :, 1] = (z * z).sum(axis=-1)
-        t[:, :, 2] = self.state.detectors.g[:b].reshape(b, nn)
-        t[:, :, 3] = src.weights.reshape(b, nn)
-        t[:, :, 4] = src.chi2.reshape(b, nn)
-        t[:, :, 5] = src.cusum.reshape(b, nn)
-        t[:, :, 6] = src.attention.reshape(b, nn)
-        self._table = t = t.reshape(b * nn, len(LINK_FIELDS))
-        return t
-
-    def _time_features(self, buf: np.ndarray, at: int) -> None:
-        buf[:, at] = self.state.k[: self.B] * (1.0 / self.T)
-        buf[:, at + 1] = self.injection_active()
-
-    def _observe_attacker(self) -> np.ndarray:
-        b, s, st = self.B, self.S, self.state
-        groups = self.layouts["attacker"]
-        buf = np.empty((b, self.observation_spaces["attacker"].shape[0]))
-        slot = buf[:, : groups[0].stop].reshape(b, s, groups[0].item_width)
-        slot[:, :, 0:2] = self._seen_true
-        slot[:, :, 2:4] = self._seen_recv
-        slot[:, :, 4:6] = self._phi * (1.0 / self.options.phi_max)
-        slot[:, :, 6:13] = self._link_table()[self._slot_flat]
-        slot[:, :, 13] = self.slot_valid
-        self._time_features(buf, groups[1].start)
-        if len(groups) > 2:
-            node = buf[:, groups[2].start: groups[2].stop].reshape(b, self.N, 4)
-            node[:, :, 0:2] = st.x[:b]
-            node[:, :, 2:4] = st.act[:b]
-            buf[:, groups[3].start: groups[3].stop] = st.ref[:b]
-        return buf
-
-    def _observe_defender(self) -> np.ndarray:
-        b, n, st = self.B, self.N, self.state
-        node_g, glob_g, link_g, time_g = self.layouts["defender"]
-        buf = np.empty((b, self.observation_spaces["defender"].shape[0]))
-        x = st.x[:b]
-        used = self._src.used
-        link = self.adj[None, :, :, None]
-        hi = np.maximum(np.where(link, used, -np.inf).max(axis=2), x)
-        lo = np.minimum(np.where(link, used, np.inf).min(axis=2), x)
-        node = buf[:, : node_g.stop].reshape(b, n, 6)
-        node[:, :, 0:2] = x
-        np.subtract(hi, lo, out=node[:, :, 2:4])
-        node[:, :, 4:6] = st.act[:b]
-        g0 = glob_g.start
-        buf[:, g0: g0 + 2] = st.ref[:b]
-        buf[:, g0 + 2] = st.grid.freq_dev_hz[:b] * (1.0 / self.options.freq_scale_hz)
-        buf[:, link_g.start: link_g.stop] = self._link_table()[self._link_flat].reshape(b, -1)
-        self._time_features(buf, time_g.start)
-        return buf
+        time = (st.k[:b], 1.0 / self.T, self.dt, _T_EPS, self.start_s)
+        links = (src.fresh, src.residual, self._inv_std, st.detectors.g[:b], src.weights,
+                 src.chi2, src.cusum, src.attention)
+        if role == "attacker":
+            return kernels.observe_attacker(
+                self._seen_true, self._seen_recv, self._phi, 1.0 / opt.phi_max, self.slot_recv,
+                self.slot_send, self.slot_valid, *links, *time,
+                self.layouts["attacker"][1].start, opt.knowledge == "full", st.x[:b],
+                st.act[:b], st.ref[:b], low, high)
+        return kernels.observe_defender(
+            st.x[:b], st.act[:b], st.ref[:b], st.grid.freq_dev_hz[:b], 1.0 / opt.freq_scale_hz,
+            src.used, self.adj, self.link_recv, self.link_send, *links, *time, low, high)
 
     def info(self, row: int | None = None) -> dict[str, Any]:
         """The batch info (every value an array with the env axis B first), or env ``row``'s
@@ -869,7 +789,7 @@ __all__ = [
     "RHPCCore",
     "action_to_sigma",
     "cached_params",
-    "clean_action",
+    "flat_action",
     "resolve_config",
     "row_info",
     "sigma_to_action",

@@ -56,7 +56,6 @@ class FeederModel:
     share_p: np.ndarray  # (n_dg,) droop weight of each DG in the P mismatch (0 for GFL)
     share_q: np.ndarray  # (n_dg,) likewise for Q
     dg_to_pq: np.ndarray  # (n_dg, n_pq) 1/sn_mva where a DG injects at a PQ bus (none on slack)
-    load_to_pq: np.ndarray  # (n_bus, n_pq) 1/sn_mva selecting the PQ buses' loads
     share_conj: np.ndarray  # (2, n_pq) conj-space injection (pu) per pu of (m_P, m_Q)
     share_pq_total: np.ndarray  # (2,) the droop shares' total injected at PQ buses
     inv_droop_sum_mw_per_hz: float  # sum_i 1/m_p,i over the GFMs
@@ -141,7 +140,6 @@ def build_feeder(cfg: ScenarioConfig) -> FeederModel:
         v_slack=v_slack, dg_bus=dg_bus, is_gfm=is_gfm,
         reference=cfg.reference_index if islanded else -1, share_p=share_p, share_q=share_q,
         dg_to_pq=on_pq / base,
-        load_to_pq=(np.arange(n_bus)[:, None] == pq[None, :]).astype(float) / base,
         share_conj=np.stack([share_p @ on_pq, -1j * (share_q @ on_pq)]),
         share_pq_total=np.array([(share_p @ on_pq).sum(), (share_q @ on_pq).sum()]),
         inv_droop_sum_mw_per_hz=float(inv_mp.sum()),
@@ -209,7 +207,7 @@ def _zbus_blas(
     #                             + the droop shares injected at the PQ buses.
     offset = (s_load[:, model.slack_bus] - s_set[:, max(model.reference, 0)]) / model.sn_mva
     # Conjugate PQ injections in pu: the iteration reads conj(S / V) = conj(S) / conj(V).
-    cs_fixed = np.conj(s_set @ model.dg_to_pq - s_load @ model.load_to_pq)
+    cs_fixed = np.conj(s_set @ model.dg_to_pq - s_load[:, model.pq_buses] * (1.0 / model.sn_mva))
     cs = cs_fixed
     mismatch = np.zeros((len(out), 2))  # (m_P, m_Q) in pu
     if model.islanded and v_start is not None:  # start from the warm-start voltages' mismatch
