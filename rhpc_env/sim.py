@@ -156,7 +156,8 @@ def make_params(cfg: ScenarioConfig, predictor: str | Predictor | None = None) -
     if isinstance(predictor, Predictor):
         pred = predictor
     else:
-        pred = make_predictor(predictor or cfg.control.predictor)
+        # the LSTM runs on the graph's links only: off them the estimate is never used
+        pred = make_predictor(predictor or cfg.control.predictor, links=graph.adj)
     base_p, base_q = feeder.base_p_load_mw, feeder.base_q_load_mvar
     pcc_base = np.abs([plan.p_pcc_mw, plan.q_pcc_mvar])
     return SimParams(

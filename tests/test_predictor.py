@@ -211,6 +211,30 @@ def test_batched_shapes_and_batch_invariance(tp):
         np.testing.assert_allclose(alone[:, 0], full[:, b], atol=1e-9, rtol=0)
 
 
+def test_links_mask_keeps_the_masked_links_bit_for_bit_and_holds_elsewhere(tp):
+    """``links``: the recurrence on the masked links is the unmasked one exactly (chunks of
+    other widths included: 9 x 1,024 links is the width the chunking avoids); elsewhere the
+    estimate is the last value used and h = c = 0; a mask that does not fit raises."""
+    weights = tp.to_weights(random_net(tp, hidden=8))
+    rng = np.random.default_rng(6)
+    adj = rng.random((5, 5)) < 0.7
+    np.fill_diagonal(adj, False)
+    for batch in (3, 512):
+        x, fresh = random_walks(rng, (batch, 5, 5), 12)
+        full, full_state = run(LSTMPredictor(weights), x, fresh)
+        masked, state = run(LSTMPredictor(weights, links=adj), x, fresh)
+        on = np.broadcast_to(adj, (batch, 5, 5))
+        np.testing.assert_array_equal(masked[:, on], full[:, on])
+        np.testing.assert_array_equal(state.h[on], full_state.h[on])
+        np.testing.assert_array_equal(state.c[on], full_state.c[on])
+        # hold: the estimate of step k + 1 is the value used at step k
+        used = np.where(fresh[1:-1, ..., None], x[1:-1], masked[:-1])
+        np.testing.assert_array_equal(masked[1:][:, ~on], used[:, ~on])
+        assert not state.h[~on].any() and not state.c[~on].any()
+    with pytest.raises(ValueError, match="links mask"):
+        LSTMPredictor(weights, links=adj).init_state((2, 4, 4), np.zeros((2, 4, 4, 2)))
+
+
 def test_state_where_resets_some_members(tp):
     lstm = LSTMPredictor(tp.to_weights(random_net(tp)))
     rng = np.random.default_rng(5)

@@ -12,11 +12,13 @@ Two predictors:
 * ``hold``: the last value used (zero-order hold).
 * ``lstm``: the paper's LSTM predictor (Algorithm 1), run statefully, one cell step per
   simulation step over all links at once (compiled kernels around numpy's matmul and tanh, whose
-  float32 rounding the cell keeps, in chunks of links). Its inputs are the value used,
-  its first difference and the staleness (steps since the last fresh packet, the paper's
-  t_local); it predicts the increment over the last value, x^(k) = v(k-1) + delta, so that it
-  extrapolates the load ramps. It is trained by ``python train/predictor.py`` (torch); the
-  weights and normalisation constants live in ``rhpc_env/control/lstm_predictor.npz``.
+  float32 rounding the cell keeps, in chunks of links); the simulator runs it on the
+  communication graph's links only (``links``), off them the estimate is never used. Its
+  inputs are the value used, its first difference and the staleness (steps since the last
+  fresh packet, the paper's t_local); it predicts the increment over the last value,
+  x^(k) = v(k-1) + delta, so that it extrapolates the load ramps. It is trained by
+  ``python train/predictor.py`` (torch); the weights and normalisation constants live in
+  ``rhpc_env/control/lstm_predictor.npz``.
 
 Shapes: ``shape`` is any leading shape of independent links, e.g. ``(B, N, N)`` dense link
 arrays [batch, receiver, sender]; values carry a trailing axis of 2 (P, Q). States are immutable
@@ -62,10 +64,15 @@ for which numpy would call gemv instead)."""
 
 
 def _chunks(m: int) -> list[int]:
-    """The widths of the chunks of m links: as few as CHUNK allows, as even as possible."""
+    """The widths of the chunks of m links: as few as CHUNK allows, as even as possible, and
+    none within 16 links of a multiple of 256 (a chunk's rows would then lie a multiple of
+    1 KiB apart and share cache sets: 1,024 links per chunk ran the kernels ~5x slower)."""
     count = max(1, -(-m // CHUNK))
-    base, extra = divmod(m, count)
-    return [base + 1] * extra + [base] * (count - extra)
+    while True:
+        base, extra = divmod(m, count)
+        if base < 16 or 16 <= base % 256 <= 240:
+            return [base + 1] * extra + [base] * (count - extra)
+        count += 1
 
 
 FORMAT_VERSION = 1
@@ -189,68 +196,62 @@ def _matmul_into(w, u, out):  # pragma: no cover (compiled)
 
 
 @numba.njit(cache=True)
-def _lstm_inputs(value, fallback, last, age, fresh, gain, offset, age_max, clip, h_old, c0,
-                 v, new_age, u):  # pragma: no cover (compiled)
-    """Links c0 .. c0 + n of an update (n = u.shape[1]; value, fallback, last, v: shape + (2,);
-    age, fresh, new_age: shape; h_old: shape + (H,); all C-contiguous): the value used and the
-    staleness (into v, new_age, see :func:`_link_step`) and the cell inputs u (5 + 1 + H, n) =
+def _lstm_inputs(v, last, age, gain, offset, age_max, clip, h_old, cells, c0,
+                 u):  # pragma: no cover (compiled)
+    """The cell inputs u (5 + 1 + H, n) of the links cells[c0 .. c0 + n] (n = u.shape[1];
+    flat link indices into v, last (L, 2), age (L,), h_old (L, H)) =
     [clip([v, v - last, min(age, age_max)] * gain + offset, +-clip) (computed in float64), 1,
     h_old] in the cell's dtype (hidden-major: each input a contiguous row)."""
     n, hid = u.shape[1], h_old.shape[-1]
-    value2, fallback2, last2 = value.reshape(-1, 2), fallback.reshape(-1, 2), last.reshape(-1, 2)
-    age1, fresh1, h2 = age.reshape(-1), fresh.reshape(-1), h_old.reshape(-1, hid)
-    v2, new_age1 = v.reshape(-1, 2), new_age.reshape(-1)
-    for k in range(c0, c0 + n):
-        _link_step(value2, fallback2, age1, fresh1, k, v2, new_age1)
     for k in range(n):
+        f = cells[c0 + k]
         for m in range(2):
-            x = v2[c0 + k, m] * gain[m] + offset[m]
+            x = v[f, m] * gain[m] + offset[m]
             u[m, k] = min(max(x, -clip), clip)
-            d = v2[c0 + k, m] - last2[c0 + k, m]
+            d = v[f, m] - last[f, m]
             u[2 + m, k] = min(max(d * gain[2 + m] + offset[2 + m], -clip), clip)
-        x = min(float(new_age1[c0 + k]), age_max) * gain[4] + offset[4]
+        x = min(float(age[f]), age_max) * gain[4] + offset[4]
         u[4, k] = min(max(x, -clip), clip)
         u[N_FEATURES, k] = 1.0  # the bias rides on a row of ones
         for j in range(hid):
-            u[N_FEATURES + 1 + j, k] = h2[c0 + k, j]
+            u[N_FEATURES + 1 + j, k] = h_old[f, j]
 
 
 @numba.njit(cache=True)
-def _lstm_cell(t, c_old, c0, c):  # pragma: no cover (compiled)
+def _lstm_cell(t, c_old, cells, c0, c):  # pragma: no cover (compiled)
     """c = sig(f) c_old + sig(i) g with sig = (1 + tanh) / 2, in the cell's dtype, for the n
-    links of a chunk starting at link c0: from its gate rows t = tanh(z) (4H, n) ordered
-    (i, f, o, g) and c_old (shape + (H,)), c (H, n) = ((tf c + c) + (ti g + g)) / 2."""
+    links cells[c0 .. c0 + n] of a chunk: from its gate rows t = tanh(z) (4H, n) ordered
+    (i, f, o, g) and c_old (L, H), c (H, n) = ((tf c + c) + (ti g + g)) / 2."""
     hid, n = c.shape
-    c2 = c_old.reshape(-1, hid)
     for j in range(hid):
         for k in range(n):
             ti, tf, g = t[j, k], t[hid + j, k], t[3 * hid + j, k]
-            co = c2[c0 + k, j]
+            co = c_old[cells[c0 + k], j]
             c[j, k] = ((tf * co + co) + (ti * g + g)) * 0.5
 
 
 @numba.njit(cache=True)
-def _lstm_output(t, c, tanh_c, c0, w_head, b_head, out_scale, v, h_new, c_new, h, head,
+def _lstm_output(t, c, tanh_c, cells, c0, w_head, b_head, out_scale, v, h_new, c_new, h, head,
                  pred):  # pragma: no cover (compiled)
-    """The chunk's new state at links c0..: h = sig(o) tanh(c) = (to tanh(c) + tanh(c)) / 2 in
-    the cell's dtype (into the scratch h (H, n) and h_new) and c (into c_new; both shape + (H,));
-    then the prediction x^ = v + (w_head h + b_head) * out_scale (float64, into pred, shape +
-    (2,)), with w_head h in the cell's dtype (into the scratch head (2, n))."""
+    """The chunk's new state at links cells[c0 ..]: h = sig(o) tanh(c) = (to tanh(c) + tanh(c))
+    / 2 in the cell's dtype (into the scratch h (H, n) and h_new) and c (into c_new; both
+    (L, H)); then the prediction x^ = v + (w_head h + b_head) * out_scale (float64, into pred,
+    (L, 2)), with w_head h in the cell's dtype (into the scratch head (2, n))."""
     hid, n = c.shape
-    h2, c2 = h_new.reshape(-1, hid), c_new.reshape(-1, hid)
     for j in range(hid):
         for k in range(n):
             tc = tanh_c[j, k]
             h[j, k] = (t[2 * hid + j, k] * tc + tc) * 0.5
     for k in range(n):
+        f = cells[c0 + k]
         for j in range(hid):
-            h2[c0 + k, j] = h[j, k]
-            c2[c0 + k, j] = c[j, k]
+            h_new[f, j] = h[j, k]
+            c_new[f, j] = c[j, k]
     _matmul_into(w_head, h, head)
-    v2, pred2 = v.reshape(-1, 2), pred.reshape(-1, 2)
     for k in range(n):
+        f = cells[c0 + k]
         for m in range(2):
-            pred2[c0 + k, m] = v2[c0 + k, m] + (np.float64(head[m, k]) + b_head[m]) * out_scale[m]
+            pred[f, m] = v[f, m] + (np.float64(head[m, k]) + b_head[m]) * out_scale[m]
 
 
 def _used_values(
@@ -396,13 +397,20 @@ class LSTMPredictor(Predictor):
 
     ``dtype`` is the precision of the cell arithmetic (float32 by default, for speed; float64
     matches torch in double to ~1e-15). Values, differences and predictions stay float64.
+    ``links``: a bool mask of the trailing dims of the state shapes (e.g. the communication
+    graph's adjacency (N, N) for states (B, N, N)), the links on which the recurrence runs;
+    elsewhere the predictor holds (the estimate is the last value used, h = c = 0). None: every
+    link. A link's arithmetic does not depend on the others, so the mask changes nothing on the
+    links it keeps.
     """
 
     name = "lstm"
 
-    def __init__(self, weights: LSTMWeights, dtype: type = np.float32) -> None:
+    def __init__(self, weights: LSTMWeights, dtype: type = np.float32,
+                 links: np.ndarray | None = None) -> None:
         self.weights = w = weights
         self.dtype = np.dtype(dtype)
+        self.links = None if links is None else readonly(np.array(links, dtype=bool))
         hid = self._hid = w.hidden
         # Gates reordered (i, f, o, g) and the sigmoid rows pre-scaled by 1/2 so that a single
         # tanh serves all four gates: sigmoid(z) = (1 + tanh(z / 2)) / 2. One matmul per step:
@@ -419,6 +427,7 @@ class LSTMPredictor(Predictor):
         self._gain = np.concatenate([1 / w.v_std, 1 / w.d_std, [1 / w.age_max]])
         self._offset = np.concatenate([-w.v_mean / w.v_std, [0.0, 0.0, 0.0]])
         self._scratch: dict[int, tuple] = {}
+        self._cells: dict[tuple[int, ...], np.ndarray] = {}
 
     def init_state(self, shape: tuple[int, ...], x0: np.ndarray) -> PredictorState:
         shape = tuple(int(s) for s in shape)
@@ -435,23 +444,42 @@ class LSTMPredictor(Predictor):
         # gate a contiguous row) and its gate rows staying in cache. The gates' matmul (BLAS)
         # and the tanh (SIMD) are numpy's: their float32 rounding is the cell's.
         w = self.weights
-        value, pred, age, fresh = _used_values(state, value, fresh)
-        last = readonly(np.ascontiguousarray(state.last, dtype=np.float64))
-        h_old, c_old = np.ascontiguousarray(state.h), np.ascontiguousarray(state.c)
-        v, new_pred = np.empty(value.shape), np.empty(value.shape)
-        new_age = np.empty(age.shape, dtype=np.int64)
-        h_new, c_new = np.empty(h_old.shape, self.dtype), np.empty(h_old.shape, self.dtype)
-        for c0, (u, t, c, tanh_c, h, head) in self._chunk_buffers(age.size):
-            _lstm_inputs(value, pred, last, age, fresh, self._gain, self._offset, w.age_max,
-                         w.input_clip, h_old, c0, v, new_age, u)
+        used = _used_values(state, value, fresh)
+        v, new_age = _step_links(*used)
+        last = np.ascontiguousarray(state.last, dtype=np.float64).reshape(-1, 2)
+        h_old, c_old = (np.ascontiguousarray(a).reshape(-1, self._hid) for a in (state.h, state.c))
+        new_pred = v.copy()  # the estimate off the recurrent links: hold
+        h_new, c_new = np.zeros(h_old.shape, self.dtype), np.zeros(h_old.shape, self.dtype)
+        cells = self._recurrent_links(new_age.shape)
+        v2, age1, pred2 = v.reshape(-1, 2), new_age.reshape(-1), new_pred.reshape(-1, 2)
+        for c0, (u, t, c, tanh_c, h, head) in self._chunk_buffers(len(cells)):
+            _lstm_inputs(v2, last, age1, self._gain, self._offset, w.age_max, w.input_clip,
+                         h_old, cells, c0, u)
             np.matmul(self._w, u, out=t)
             np.tanh(t, out=t)
-            _lstm_cell(t, c_old, c0, c)
+            _lstm_cell(t, c_old, cells, c0, c)
             np.tanh(c, out=tanh_c)
-            _lstm_output(t, c, tanh_c, c0, self._wo, self._bo, self._out_scale, v, h_new, c_new,
-                         h, head, new_pred)
+            _lstm_output(t, c, tanh_c, cells, c0, self._wo, self._bo, self._out_scale, v2,
+                         h_new, c_new, h, head, pred2)
+        shape = new_age.shape + (self._hid,)
         return PredictorState(last=_readonly(v), pred=_readonly(new_pred), age=new_age,
-                              h=h_new, c=c_new)
+                              h=h_new.reshape(shape), c=c_new.reshape(shape))
+
+    def _recurrent_links(self, shape: tuple[int, ...]) -> np.ndarray:
+        """Flat indices of the links of ``shape`` on which the recurrence runs (cached)."""
+        cells = self._cells.get(shape)
+        if cells is None:
+            if self.links is None:
+                cells = np.arange(int(np.prod(shape)), dtype=np.int64)
+            else:
+                if self.links.shape != shape[len(shape) - self.links.ndim:]:
+                    raise ValueError(f"links mask of shape {self.links.shape} does not fit "
+                                     f"states of shape {shape}")
+                cells = np.flatnonzero(np.broadcast_to(self.links, shape)).astype(np.int64)
+            if len(self._cells) >= 8:
+                self._cells.clear()
+            self._cells[shape] = cells = readonly(cells)
+        return cells
 
     def _chunk_buffers(self, m: int) -> list[tuple[int, tuple[np.ndarray, ...]]]:
         """For m links, each chunk's first link and its scratch arrays, reused across steps
@@ -473,20 +501,22 @@ class LSTMPredictor(Predictor):
         return chunks
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_scratch": {}}
+        return {**self.__dict__, "_scratch": {}, "_cells": {}}
 
 
 def make_predictor(
-    kind: str, weights_path: str | Path | None = None, dtype: type = np.float32
+    kind: str, weights_path: str | Path | None = None, dtype: type = np.float32,
+    links: np.ndarray | None = None,
 ) -> Predictor:
     """The predictor ``kind`` ('hold' or 'lstm', as ``ControlConfig.predictor``).
 
     'lstm' reads ``weights_path`` (default: the shipped ``lstm_predictor.npz``); a missing file
-    raises :class:`PredictorError` telling how to train it.
+    raises :class:`PredictorError` telling how to train it. ``links``: the LSTM's recurrent
+    links (see :class:`LSTMPredictor`).
     """
     if kind == "hold":
         return HoldPredictor()
     if kind == "lstm":
         path = DEFAULT_WEIGHTS if weights_path is None else weights_path
-        return LSTMPredictor(LSTMWeights.load(path), dtype=dtype)
+        return LSTMPredictor(LSTMWeights.load(path), dtype=dtype, links=links)
     raise ValueError(f"unknown predictor {kind!r}; allowed values are ['hold', 'lstm']")

@@ -9,7 +9,9 @@ batch of B microgrids at once,
 the implicit Z-bus (Gauss) iteration with one slack bus s, warm-started from the previous step's
 voltages. It converges linearly (about 7 to 9 iterations to 1e-9 pu on this feeder from a flat
 start, fewer warm). Small batches run a compiled loop (numba), large ones one batched complex
-matmul (BLAS) per iteration; ``rhpc_env.bench powerflow`` measures both against pandapower.
+matmul (BLAS) per iteration with the elementwise rest of the iteration in one compiled pass
+(numpy's complex arithmetic bit for bit); ``rhpc_env.bench powerflow`` measures both against
+pandapower.
 
 Who supplies the mismatch (``../shared/DESIGN.md`` section 2):
 
@@ -182,7 +184,7 @@ def solve(
             model.inv_droop_sum_mw_per_hz)
     else:
         out, mismatch, converged, iterations = _zbus_blas(
-            model, p_set_mw + 1j * q_set_mvar, p_load_mw + 1j * q_load_mvar, v_start)
+            model, p_set_mw, q_set_mvar, p_load_mw, q_load_mvar, v_start)
         arrays = _result_arrays(
             out, mismatch, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, model.pq_buses,
             model.slack_bus, model.reference, model.v_slack, model.sn_mva, model.islanded,
@@ -192,78 +194,122 @@ def solve(
 
 
 def _zbus_blas(
-    model: FeederModel, s_set: np.ndarray, s_load: np.ndarray, v_start: np.ndarray | None
+    model: FeederModel, p_set: np.ndarray, q_set: np.ndarray, p_load: np.ndarray,
+    q_load: np.ndarray, v_start: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """The fixed point over the whole batch with one BLAS matmul per iteration."""
-    n_pq = len(model.pq_buses)
-    out = np.empty((len(s_set), n_pq + 1), dtype=complex)  # PQ voltages, V_s x slack current
-    if v_start is None:
-        out[:, :n_pq] = model.v_slack
-        out[:, n_pq] = 0.0
+    """The fixed point over the whole batch: one BLAS matmul per iteration, the elementwise
+    work of an iteration in one compiled pass (:func:`_zbus_update`)."""
+    warm = v_start is not None
+    if warm:  # V_s (Y_s . V), the last column of the start
+        slack_start = v_start @ model.ybus[model.slack_bus] * model.v_slack
     else:
-        out[:, :n_pq] = v_start[:, model.pq_buses]
-        out[:, n_pq] = v_start @ model.ybus[model.slack_bus] * model.v_slack
-    # load + losses - setpoints = slack injection + (its bus's load - reference setpoint)
-    #                             + the droop shares injected at the PQ buses.
-    offset = (s_load[:, model.slack_bus] - s_set[:, max(model.reference, 0)]) / model.sn_mva
-    # Conjugate PQ injections in pu: the iteration reads conj(S / V) = conj(S) / conj(V).
-    cs_fixed = np.conj(s_set @ model.dg_to_pq - s_load[:, model.pq_buses] * (1.0 / model.sn_mva))
-    cs = cs_fixed
-    mismatch = np.zeros((len(out), 2))  # (m_P, m_Q) in pu
-    if model.islanded and v_start is not None:  # start from the warm-start voltages' mismatch
-        mismatch = _islanded_mismatch(model, out, mismatch, offset) / (1.0 - model.share_pq_total)
-        cs = cs_fixed + mismatch @ model.share_conj
-    tol = model.tol_pu
+        v_start, slack_start = np.empty((0, 0), dtype=complex), np.empty(0, dtype=complex)
+    out, mismatch, offset, cs_fixed, cur, converged = _zbus_start(
+        p_set, q_set, p_load, q_load, v_start, slack_start, warm, model.pq_buses,
+        model.slack_bus, max(model.reference, 0), model.sn_mva, model.v_slack, model.dg_to_pq,
+        model.islanded, model.share_conj, model.share_pq_total)
     iterations = 0
-    prev = out
-    converged = np.isfinite(out).all(-1)  # max_iter = 0: |out - out| < tol where finite
-    cur = np.empty((len(out), n_pq), dtype=complex)
     with np.errstate(all="ignore"):
         for iterations in range(1, model.max_iter + 1):  # noqa: B007 (the count is reported)
             prev = out
-            _divide_conj(cs, out, cur)  # cs / conj(V_L), bit for bit as numpy divides
             out = cur @ model.z_ext
-            converged = _add_and_compare(out, model.v_nl_ext, prev, tol)
-            if model.islanded:
-                mismatch = _islanded_mismatch(model, out, mismatch, offset)
-                cs = cs_fixed + mismatch @ model.share_conj
+            converged = _zbus_update(out, prev, model.v_nl_ext, model.tol_pu, model.islanded,
+                                     mismatch, offset, model.share_pq_total, cs_fixed,
+                                     model.share_conj, cur)
             if converged.all():
                 break
     return out, mismatch, converged, iterations
 
 
 @numba.njit(cache=True)
-def _divide_conj(cs, out, cur):  # pragma: no cover (compiled)
-    """cur = cs / conj(out[:, :n_pq]) with numpy's complex division (Smith's algorithm, the
-    reciprocal of the scaled denominator), so that the result is numpy's bit for bit."""
-    for b in range(cur.shape[0]):
-        for k in range(cur.shape[1]):
-            ar, ai = cs[b, k].real, cs[b, k].imag
-            br, bi = out[b, k].real, -out[b, k].imag
-            if abs(br) >= abs(bi):
-                if br == 0 and bi == 0:
-                    cur[b, k] = complex(ar / abs(br), ai / abs(br))
-                else:
-                    rat = bi / br
-                    scl = 1.0 / (br + bi * rat)
-                    cur[b, k] = complex((ar + ai * rat) * scl, (ai - ar * rat) * scl)
-            else:
-                rat = br / bi
-                scl = 1.0 / (bi + br * rat)
-                cur[b, k] = complex((ar * rat + ai) * scl, (ai * rat - ar) * scl)
+def _cdiv(ar, ai, br, bi):  # pragma: no cover (compiled)
+    """(ar + i ai) / (br + i bi) as numpy divides complex numbers (Smith's algorithm with the
+    reciprocal of the scaled denominator), bit for bit."""
+    if abs(br) >= abs(bi):
+        if br == 0 and bi == 0:
+            return complex(ar / abs(br), ai / abs(br))
+        rat = bi / br
+        scl = 1.0 / (br + bi * rat)
+        return complex((ar + ai * rat) * scl, (ai - ar * rat) * scl)
+    rat = br / bi
+    scl = 1.0 / (bi + br * rat)
+    return complex((ar * rat + ai) * scl, (ai * rat - ar) * scl)
 
 
 @numba.njit(cache=True)
-def _add_and_compare(out, v_nl_ext, prev, tol):  # pragma: no cover (compiled)
-    """out += v_nl_ext in place; returns per row whether max_j |out - prev| < tol (NaN: False).
+def _injection_update(out, b, mismatch, cs_fixed, share_conj, islanded,
+                      cur):  # pragma: no cover (compiled)
+    """Row b of the next iteration's currents cur = cs / conj(V_L), cs = cs_fixed + (m_P, m_Q)
+    @ share_conj (islanded; else cs_fixed). numpy's product and division bit for bit: each
+    share_conj row is real (P) or imaginary (Q), so each part of the product is one rounding."""
+    m_p, m_q = mismatch[b, 0], mismatch[b, 1]
+    for j in range(cur.shape[1]):
+        c = cs_fixed[b, j]
+        if islanded:
+            s0, s1 = share_conj[0, j], share_conj[1, j]
+            c = complex(c.real + (m_p * s0.real + m_q * s1.real),
+                        c.imag + (m_p * s0.imag + m_q * s1.imag))
+        cur[b, j] = _cdiv(c.real, c.imag, out[b, j].real, -out[b, j].imag)
 
-    The same decision as ``np.abs(out - prev).max(-1) < tol``: |d| is compared through |d|^2
-    where that is unambiguous (away from tol^2 by far more than its rounding) and by hypot
-    (np.abs) where it is close."""
+
+@numba.njit(cache=True)
+def _zbus_start(p_set, q_set, p_load, q_load, v_start, slack_start, warm, pq, slack, ref, base,
+                v_slack, dg_to_pq, islanded, share_conj, share_total):  # pragma: no cover
+    """The start of the BLAS iteration: ``out`` (B, n_pq + 1) (PQ voltages and V_s Y_s . V; flat
+    or warm), the mismatch estimate (warm islanded: at the start voltages), the slack offset,
+    the fixed conjugate PQ injections cs_fixed (pu), the first currents and the rows whose
+    start is finite. Each DG is alone on its bus (config), so every entry of s_set @ dg_to_pq
+    is one product, as numpy's matmul rounds it."""
+    batch, n_pq, n_dg = p_set.shape[0], pq.shape[0], p_set.shape[1]
+    out = np.empty((batch, n_pq + 1), dtype=np.complex128)
+    mismatch = np.zeros((batch, 2))
+    offset = np.empty(batch, dtype=np.complex128)
+    cs_fixed = np.empty((batch, n_pq), dtype=np.complex128)
+    cur = np.empty((batch, n_pq), dtype=np.complex128)
+    finite = np.empty(batch, dtype=np.bool_)
+    inv_base = 1.0 / base
+    for b in range(batch):
+        for k in range(n_pq):
+            out[b, k] = v_start[b, pq[k]] if warm else v_slack
+        out[b, n_pq] = slack_start[b] if warm else 0j
+        # load + losses - setpoints = slack injection + (its bus's load - reference setpoint)
+        offset[b] = _cdiv(p_load[b, slack] - p_set[b, ref], q_load[b, slack] - q_set[b, ref],
+                          base, 0.0)
+        for k in range(n_pq):
+            inj_p, inj_q = 0.0, 0.0
+            for g in range(n_dg):
+                if dg_to_pq[g, k] != 0.0:
+                    inj_p, inj_q = p_set[b, g] * dg_to_pq[g, k], q_set[b, g] * dg_to_pq[g, k]
+            bus = pq[k]
+            cs_fixed[b, k] = complex(inj_p - p_load[b, bus] * inv_base,
+                                     -(inj_q - q_load[b, bus] * inv_base))
+        if islanded and warm:  # start from the warm-start voltages' mismatch
+            o = out[b, n_pq]
+            mismatch[b, 0] = (o.real + offset[b].real) / (1.0 - share_total[0])
+            mismatch[b, 1] = (-o.imag + offset[b].imag) / (1.0 - share_total[1])
+        ok = True
+        for k in range(n_pq + 1):
+            ok = ok and abs(out[b, k].real) < np.inf and abs(out[b, k].imag) < np.inf
+        finite[b] = ok
+        _injection_update(out, b, mismatch, cs_fixed, share_conj, islanded and warm, cur)
+    return out, mismatch, offset, cs_fixed, cur, finite
+
+
+@numba.njit(cache=True)
+def _zbus_update(out, prev, v_nl_ext, tol, islanded, mismatch, offset, share_total, cs_fixed,
+                 share_conj, cur):  # pragma: no cover (compiled)
+    """After an iteration's matmul, in place: out += v_nl_ext; islanded, the next mismatch
+    estimate (its gain is only the losses' sensitivity: the shares injected at the PQ buses
+    are counted with the current estimate and cancel what the slack no longer supplies); and,
+    unless every row has converged, the next currents into cur. Returns per row whether
+    max_j |out - prev| < tol (NaN: False): |d| is compared through |d|^2 where that is
+    unambiguous (away from tol^2 by far more than its rounding) and by hypot where it is close,
+    the decision of ``np.abs(out - prev).max(-1) < tol``."""
     rows, cols = out.shape
     below = np.empty(rows, dtype=np.bool_)
     fast = 1e-150 < tol < 1e150  # tol^2 neither under- nor overflows
     lo, hi = tol * tol * (1.0 - 1e-9), tol * tol * (1.0 + 1e-9)
+    done = True
     for b in range(rows):
         ok = True
         for j in range(cols):
@@ -275,19 +321,15 @@ def _add_and_compare(out, v_nl_ext, prev, tol):  # pragma: no cover (compiled)
                 if not (fast and sq < lo):
                     ok = (not (fast and sq > hi)) and math.hypot(dr, di) < tol
         below[b] = ok
+        done = done and ok
+        if islanded:
+            o = out[b, cols - 1]
+            mismatch[b, 0] = (o.real + offset[b].real) + mismatch[b, 0] * share_total[0]
+            mismatch[b, 1] = (-o.imag + offset[b].imag) + mismatch[b, 1] * share_total[1]
+    if not done:
+        for b in range(rows):
+            _injection_update(out, b, mismatch, cs_fixed, share_conj, islanded, cur)
     return below
-
-
-def _islanded_mismatch(
-    model: FeederModel, out: np.ndarray, mismatch: np.ndarray, offset: np.ndarray
-) -> np.ndarray:
-    """(B, 2) next mismatch estimate (pu) at the voltages of ``out`` (last column: V_s Y_s . V).
-
-    Its gain is only the losses' sensitivity: the shares injected at the PQ buses are counted
-    with the current estimate and cancel what the slack no longer supplies.
-    """
-    s_slack = np.conj(out[:, -1]) + offset
-    return s_slack.view(np.float64).reshape(-1, 2) + mismatch * model.share_pq_total
 
 
 @numba.njit(cache=True)

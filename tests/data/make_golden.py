@@ -128,9 +128,12 @@ def make_params(case: dict) -> sim.SimParams:
             _FEEDERS[c.mode] = build_feeder(c)
         return _FEEDERS[c.mode]
 
+    # The LSTM runs on every link, as when the rollouts were recorded (the simulator runs it
+    # on the graph's links only; that changes nothing on them, tests/test_predictor.py checks
+    # it, and the fingerprint of ``predicted`` covers the links off the graph too).
     pred = case["predictor"]
-    if pred == "lstm64":
-        pred = make_predictor("lstm", dtype=np.float64)
+    if pred in ("lstm", "lstm64"):
+        pred = make_predictor("lstm", dtype=np.float64 if pred == "lstm64" else np.float32)
     with mock.patch.object(sim, "build_feeder", feeder):
         return sim.make_params(cfg, predictor=pred)
 
