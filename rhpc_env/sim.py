@@ -268,6 +268,10 @@ def reset_members(
         "k", "x", "s", "ref", "act", "x_pcc", "v", "p_out", "q_out", "stamp", "held", "held_act",
         "compromised", "attacked", "load_path", "delays", "lost", "pcc_lost", "alive",
     )}
+    changes["grid"] = PowerFlowResult(**{
+        f.name: max(getattr(state.grid, f.name), getattr(new.grid, f.name))
+        if f.name == "iterations" else rows(getattr(state.grid, f.name), getattr(new.grid, f.name))
+        for f in dataclasses.fields(PowerFlowResult)})
     changes["sent"] = rows(state.sent, new.sent, axis=1)
     changes["sent_act"] = rows(state.sent_act, new.sent_act, axis=1)
     changes["predictor"] = state.predictor.where(mask, _spread_rows(new.predictor, mask))

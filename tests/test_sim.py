@@ -52,9 +52,15 @@ def test_reset_members_restarts_only_those_rows(attacked_params):
     for _ in range(40):
         state, _ = sim.step(params, state)
     other_before = state.x[0].copy()
+    grid_before = state.grid
     state = sim.reset_members(params, state, np.array([False, True]), sim.rngs_from_seeds([9]))
     assert state.k.tolist() == [40, 0]
     np.testing.assert_array_equal(state.x[0], other_before)
+    # the grid result too: the kept row as it was, the restarted one its initial power flow
+    fresh = sim.reset(params, sim.rngs_from_seeds([9])).grid
+    for name in ("vm_pu", "p_dg_mw", "p_load_mw", "freq_dev_hz", "v_complex", "converged"):
+        np.testing.assert_array_equal(getattr(state.grid, name)[0], getattr(grid_before, name)[0])
+        np.testing.assert_array_equal(getattr(state.grid, name)[1], getattr(fresh, name)[0])
     restarted = [state.x[1]]
     for _ in range(STEPS):
         state, _ = sim.step(params, state)

@@ -49,7 +49,6 @@ from rhpc_env.config import ScenarioConfig, load_config
 from rhpc_env.control import attention as att
 from rhpc_env.envs import kernels
 from rhpc_env.envs.suite import NONE, AttackSuite, resolve_attack_names
-from rhpc_env.grid.powerflow import PowerFlowResult
 
 ROLES = ("attacker", "defender")
 OBS_CLIP = 1e6
@@ -499,11 +498,8 @@ class RHPCCore:
             if full:
                 state = sim.reset(self.params, rngs + twins, attacked=self._attacked)
             else:
-                old = self.state
-                state = sim.reset_members(self.params, old, mask_r, rngs + twins,
+                state = sim.reset_members(self.params, self.state, mask_r, rngs + twins,
                                           attacked=self._attacked)
-                if state.grid is old.grid:  # reset_members does not splice the grid: do it
-                    state = dataclasses.replace(state, grid=self._splice_grid(state, mask_r))
         self._kind = kinds if full else self._kind.copy()
         if not full:
             self._kind[idx] = kinds
@@ -513,24 +509,6 @@ class RHPCCore:
         self.state = state
         self._reset_slots(mask, full)
         self._reset_source(mask, full)
-
-    def _splice_grid(self, state: sim.SimState, mask_r: np.ndarray) -> PowerFlowResult:
-        """The grid result with the restarted rows' initial power flow (x = 0 at k = 0)."""
-        p = self.params
-        rows = int(mask_r.sum())
-        fresh = sim._power_flow(p, state.load_path[mask_r, 0], np.tile(p.p_base, (rows, 1)),
-                                np.tile(p.q_base, (rows, 1)), None)
-        old = state.grid
-        out = {}
-        for f in dataclasses.fields(PowerFlowResult):
-            a, new = getattr(old, f.name), getattr(fresh, f.name)
-            if isinstance(a, np.ndarray):
-                a = a.copy()
-                a[mask_r] = new
-            elif f.name == "iterations":
-                a = max(a, new)
-            out[f.name] = a
-        return PowerFlowResult(**out)
 
     def _reset_slots(self, mask: np.ndarray, full: bool) -> None:
         b, n, s = self.B, self.N, self.S
