@@ -259,11 +259,10 @@ def _distance(link, own, s) -> float:  # pragma: no cover (compiled)
 
 @numba.njit(cache=True)
 def _attention_kernel(recv, own_x, fresh, adj, recv_hist, own_hist, count, pos, recv_ema,
-                      own_ema, old_scores, sig, enabled, gamma, dist, weights):  # pragma: no cover
+                      own_ema, old_scores, sig, enabled, gamma, weights):  # pragma: no cover
     """One attention step for every link; see :func:`update`. Returns ok (sigma valid), the new
-    ring buffers, EMAs and the scores; writes the distances into ``dist`` (B, N, N, 3) and the
-    attention weights (:func:`attention_weights` of the scores) into ``weights`` (B, N, N)
-    unless they are empty."""
+    ring buffers, EMAs and the scores; writes the attention weights (:func:`attention_weights`
+    of the scores) into ``weights`` (B, N, N) unless it is empty."""
     b, n = own_x.shape[0], own_x.shape[1]
     ok = _sigma_ok(sig) if enabled else True
     new_recv_hist = np.empty_like(recv_hist)
@@ -271,7 +270,6 @@ def _attention_kernel(recv, own_x, fresh, adj, recv_hist, own_hist, count, pos, 
     ema = np.empty_like(recv_ema)
     new_own_ema = np.empty_like(own_ema)
     scores = np.empty((b, n, n))
-    full = dist.size > 0
     if not ok:
         return ok, new_recv_hist, new_own_hist, ema, new_own_ema, scores
     link_mean = _ring_means(recv_hist, count, new_recv_hist).reshape(b, n, n, 2)
@@ -300,9 +298,6 @@ def _attention_kernel(recv, own_x, fresh, adj, recv_hist, own_hist, count, pos, 
                 if not on:
                     scores[bb, i, j] = -np.inf
                     continue
-                if full:
-                    for s in range(3):
-                        dist[bb, i, j, s] = _distance(link, own, s)
                 if not fresh[bb, i, j]:
                     scores[bb, i, j] = old_scores[bb, i, j]  # lost packet: the score is held
                 elif enabled:
@@ -342,7 +337,6 @@ def _check_update_args(state: AttentionState, recv, own_x, fresh, adj):
 
 
 _NO_SIGMA = np.zeros((1, 1, 3))
-_NO_DIST = np.zeros((0, 0, 0, 3))
 _NO_WEIGHTS = np.zeros((0, 0, 0))
 
 
@@ -394,7 +388,7 @@ def _update(state, recv, own_x, fresh, adj, cfg, sigma, weights):
     sig = _sigma_rows(sigma, b, n) if cfg.enabled else _NO_SIGMA
     ok, recv_hist, own_hist, ema, own_ema, scores = _attention_kernel(
         recv, own_x, fresh, adj, *_rings(state), state.recv_ema, state.own_ema, state.scores,
-        sig, bool(cfg.enabled), float(cfg.gamma), _NO_DIST, weights)
+        sig, bool(cfg.enabled), float(cfg.gamma), weights)
     if not ok:
         raise ValueError("sigma must be finite and >= 0")
     new_state = AttentionState(

@@ -72,7 +72,6 @@ class AttackSuite:
                 self.replay_slot[a] = len(self.replay_slot)
         self.record_steps = max(
             [self.attacks[a].record_steps for a in self.replay_slot], default=0)
-        self.start_s = float(cfg.fdi.start_s)
         self.is_attack = np.array([a is not None for a in self.attacks])  # (K,): not "none"
         self.names_array = np.asarray(self.names)
 
@@ -117,11 +116,8 @@ class AttackSuite:
     ) -> tuple[SuiteState, np.ndarray]:
         """phi (B, N, N, 2): each member's own attack on its compromised links."""
         phi = np.zeros(np.shape(x_true_sent))
-        t_arr = np.asarray(t, dtype=float)
-        if not np.any(t_arr + 1e-9 >= self.start_s):
-            return state, phi
         for a, attack in enumerate(self.attacks):
-            if attack is None:
+            if attack is None or not np.any(attack.active(t)):
                 continue
             member = state.kind == a
             if not member.any():
