@@ -136,6 +136,7 @@ class StepInfo:
 
     grid: PowerFlowResult
     fresh: np.ndarray  # (B, N, N) a new packet arrived
+    delivered: np.ndarray  # (B, N, N, 2) true value x_j(k - tau) carried, before phi (where fresh)
     used: np.ndarray  # (B, N, N, 2) the value each receiver used for each neighbour
     predicted: np.ndarray  # (B, N, N, 2) the predictor's estimate
     phi: np.ndarray  # (B, N, N, 2) injection applied
@@ -512,8 +513,8 @@ def _channel(k, x, act, sent, sent_act, delays, lost, pcc_lost, load_path, stamp
     phi, held, held_act, stamp, used, residual = _receive(
         value, flags, fresh, sent_at, target, _NONE4, injection, held, held_act, stamp,
         predicted, adj)
-    return (sent, sent_act, fresh, a_pcc, p_load, q_load, phi, held, held_act, stamp, used,
-            residual)
+    return (sent, sent_act, value, fresh, a_pcc, p_load, q_load, phi, held, held_act, stamp,
+            used, residual)
 
 
 _NONE4 = np.zeros((0, 0, 0, 0))
@@ -552,7 +553,7 @@ def step(
     # 3. the predictor fills lost packets, the residual received - predicted on fresh ones.
     attack_state = state.attack
     if params.attack is None:
-        (sent, sent_act, fresh, a_pcc, p_load, q_load, phi, held, held_act, stamp, used,
+        (sent, sent_act, value, fresh, a_pcc, p_load, q_load, phi, held, held_act, stamp, used,
          residual) = _channel(*channel, injection, state.held, state.held_act, estimate)
     else:
         sent, sent_act, value, flags, fresh, sent_at, target, a_pcc, p_load, q_load = _deliver(
@@ -596,7 +597,8 @@ def step(
         pcc_lost=state.pcc_lost, alive=ok, grid=grid,
     )
     info = StepInfo(
-        grid=grid, fresh=fresh, used=used, predicted=predicted, phi=phi, scores=scores,
+        grid=grid, fresh=fresh, delivered=value, used=used, predicted=predicted, phi=phi,
+        scores=scores,
         weights=weights, attention_weights=a_weights, alarms=alarms, residual=residual,
         converged=grid.converged,
     )

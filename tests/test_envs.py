@@ -318,6 +318,31 @@ def test_injection_acts_only_from_start_and_follows_the_action():
     np.testing.assert_array_equal(core.slot_recv[0], np.arange(5))
 
 
+def test_sent_is_the_true_value_under_1e12_injections():
+    """The attacker's ``sent`` feature is the true value the packet carried, x_j(k - tau), to
+    float32 precision even under 1e12 injections (received - phi would lose ~1e-4 there)."""
+    env = par_env(phi_max=1e12)
+    core = env.core
+    env.reset(seed=5)
+    sl = core.obs_indices("attacker")
+    history = [core.state.x[0].copy()]  # x(k) broadcast at step k
+    a = np.ones(10, dtype=np.float32)
+    checked = 0
+    for k in range(STEPS):
+        obs, _, _, _, info = env.step({"attacker": a, "defender": np.zeros(3, np.float32)})
+        sent = obs["attacker"][sl["sent"]]
+        for q in range(core.S):
+            i, j = core.slot_recv[0, q], core.slot_send[0, q]
+            if not core._src.fresh[0, i, j] or np.abs(info["attacker"]["phi"][i, j]).max() == 0:
+                continue
+            options = [history[k - tau][j] for tau in range(min(k, core.params.max_delay) + 1)]
+            err = min(np.abs(sent[q] - x.astype(np.float32)).max() for x in options)
+            assert err == 0.0, (k, q, err)
+            checked += 1
+        history.append(info["attacker"]["x"].copy())
+    assert checked > 50
+
+
 def test_rate_form_accumulates():
     env = par_env(rate_form=True, phi_max=0.5)
     env.reset(seed=3)

@@ -212,6 +212,7 @@ class _Source:
     """The per-link arrays of the last step (or reset) that observations and info read, (B, ...)."""
 
     fresh: np.ndarray  # (B, N, N) bool
+    delivered: np.ndarray  # (B, N, N, 2) true value carried (where fresh)
     used: np.ndarray  # (B, N, N, 2)
     residual: np.ndarray  # (B, N, N, 2)
     weights: np.ndarray  # (B, N, N)
@@ -540,7 +541,8 @@ class RHPCCore:
         st = self.state
         zeros_b = np.zeros((b, n, n), dtype=bool)
         fresh = _Source(
-            fresh=zeros_b, used=st.held[:b], residual=np.zeros((b, n, n, 2)),
+            fresh=zeros_b, delivered=st.held[:b], used=st.held[:b],
+            residual=np.zeros((b, n, n, 2)),
             weights=att.attention_weights(st.attention.scores[:b], self.adj),
             chi2=zeros_b, cusum=zeros_b, attention=zeros_b, any=zeros_b,
             phi=np.zeros((b, n, n, 2)),
@@ -599,13 +601,14 @@ class RHPCCore:
         self.state = state
         al = info.alarms
         src = self._src = _Source(
-            fresh=info.fresh[:b], used=info.used[:b], residual=info.residual[:b],
+            fresh=info.fresh[:b], delivered=info.delivered[:b], used=info.used[:b],
+            residual=info.residual[:b],
             weights=info.attention_weights[:b], chi2=al["chi2"][:b], cusum=al["cusum"][:b],
             attention=al["attention"][:b], any=al["any"][:b], phi=info.phi[:b],
         )
         if self.attacker_learns:
-            kernels.update_seen(src.fresh, src.used, src.phi, self.slot_recv, self.slot_send,
-                                self._seen_true, self._seen_recv)
+            kernels.update_seen(src.fresh, src.delivered, src.used, self.slot_recv,
+                                self.slot_send, self._seen_true, self._seen_recv)
         rewards = self._rewards(active)
         return rewards, ~state.alive[:b], state.k[:b] >= self.T
 

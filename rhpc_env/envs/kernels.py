@@ -155,16 +155,16 @@ def defender_sigma(action, sigma_ref, sigma_max, rows):  # pragma: no cover (com
 
 
 @numba.njit(cache=True)
-def update_seen(fresh, used, phi, recv, send, seen_true, seen_recv):  # pragma: no cover
-    """On slots whose link delivered a packet this step, in place: seen_recv = the value used
-    (received), seen_true = received - phi (the value sent). fresh (B, N, N); used, phi
+def update_seen(fresh, delivered, used, recv, send, seen_true, seen_recv):  # pragma: no cover
+    """On slots whose link delivered a packet this step, in place: seen_true = the true value
+    it carried, seen_recv = the value used (received). fresh (B, N, N); delivered, used
     (B, N, N, 2); recv, send (B, S); seen_* (B, S, 2)."""
     for bb in range(seen_true.shape[0]):
         for k in range(seen_true.shape[1]):
             i, j = recv[bb, k], send[bb, k]
             if fresh[bb, i, j]:
                 for m in range(2):
-                    seen_true[bb, k, m] = used[bb, i, j, m] - phi[bb, i, j, m]
+                    seen_true[bb, k, m] = delivered[bb, i, j, m]
                     seen_recv[bb, k, m] = used[bb, i, j, m]
 
 
