@@ -102,6 +102,14 @@ def test_same_step_autoreset_gives_final_obs():
     assert (info["k"] == 1).all() and not trunc.any()
 
 
+def test_autoreset_mode_by_value_or_name_and_a_clear_error():
+    for mode in ("SameStep", "SAME_STEP", "same_step"):
+        assert make_vec("RHPC-Islanded-v0", 1, autoreset_mode=mode).metadata[
+            "autoreset_mode"] == AutoresetMode.SAME_STEP
+    with pytest.raises(ValueError, match="autoreset_mode must be .*NextStep"):
+        make_vec("RHPC-Islanded-v0", 1, autoreset_mode="sometimes")
+
+
 def test_disabled_autoreset_with_reset_mask():
     venv = make_vec("RHPC-Islanded-v0", 3, autoreset_mode=AutoresetMode.DISABLED)
     venv.reset(seed=0)

@@ -47,6 +47,18 @@ def _seeds(seed: int | list[int | None] | None, n: int) -> list[int | None]:
     return seeds
 
 
+def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
+    """``mode`` as an AutoresetMode (its value, e.g. "SameStep", or its name, "SAME_STEP")."""
+    if isinstance(mode, AutoresetMode):
+        return mode
+    for m in AutoresetMode:
+        if mode in (m.value, m.name) or str(mode).lower() == m.name.lower():
+            return m
+    allowed = [m.value for m in AutoresetMode] + [m.name for m in AutoresetMode]
+    raise ValueError(f"autoreset_mode must be an AutoresetMode or one of {allowed}, "
+                     f"got {mode!r}")
+
+
 def _warn_horizon(limit: int, horizon: int) -> None:
     if limit > horizon:
         gym.logger.warn(
@@ -77,7 +89,7 @@ class _RoleVectorEnv(VectorEnv):
         self.num_envs = num_envs
         self.max_episode_steps = int(max_episode_steps or self.core.T)
         _warn_horizon(self.max_episode_steps, self.core.T)
-        mode = AutoresetMode(autoreset_mode) if isinstance(autoreset_mode, str) else autoreset_mode
+        mode = _autoreset_mode(autoreset_mode)
         self.autoreset_mode = mode
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
