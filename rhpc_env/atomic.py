@@ -1,13 +1,15 @@
 """Atomic file writes: a temporary file in the target's folder, then ``os.replace``.
 
 An interrupted run (a crash, a kill) leaves either the old file or the new one, never a torn
-one, and at most a hidden temporary file (``.<name>.*``) behind.
+one, and at most a hidden temporary file (``.<name>.<8 random characters>[suffix]``) behind, which
+:func:`remove_stale_temporaries` clears when a run resumes in that folder.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -27,6 +29,20 @@ def atomic_save(path: Path, save: Callable[[str], None], suffix: str = "") -> No
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+_TEMPORARY = re.compile(r"^\..+\.[a-z0-9_]{8}(\.[^.]+)?$")
+"""The names :func:`atomic_save` gives its temporaries (``tempfile.mkstemp``'s 8 characters)."""
+
+
+def remove_stale_temporaries(folder: Path) -> list[Path]:
+    """Delete the temporaries an interrupted :func:`atomic_save` left in ``folder`` (call it only
+    where no other process is writing); returns what was deleted."""
+    folder = Path(folder)
+    stale = [f for f in folder.glob(".*") if f.is_file() and _TEMPORARY.match(f.name)]
+    for f in stale:
+        f.unlink(missing_ok=True)
+    return stale
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

@@ -24,9 +24,10 @@ flow) stepped through the PettingZoo parallel API with both agents acting (rando
 against the same step with ``pp.runpp`` run on every power flow's injections, as
 pandapower-based environments do each step (the fast solution still drives the step, so the
 baseline is our step plus runpp: conservative by ~1 %), and the vector env at B = 256
-(``gymnasium.make_vec``, the attacker's view). Prints a breakdown of the single step (power
-flow, protocol, cyber layer, API wrappers; cProfile shares) and, with ``--json``,
-``steps_per_s_single``, ``speedup_vs_pandapower_step``, ``env_steps_per_s_vec256``.
+(``gymnasium.make_vec``, the attacker's view); each the best of ``REPEATS`` blocks of steps.
+Prints a breakdown of the single step (power flow, protocol, cyber layer, API wrappers;
+cProfile shares) and, with ``--json``, ``steps_per_s_single``,
+``speedup_vs_pandapower_step``, ``env_steps_per_s_vec256``.
 """
 
 from __future__ import annotations
@@ -53,6 +54,9 @@ from rhpc_env.grid.reference import (
 )
 
 BATCH = 256
+REPEATS = 3
+"""``env``: each figure is the best of this many consecutive blocks (mean time per step within
+a block), as ``timeit`` recommends on a shared machine: other tenants only ever add time."""
 
 
 def _time_runpp(
@@ -337,13 +341,14 @@ def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
     rng = np.random.default_rng(seed)
     env = rhpc_env.parallel_env("islanded")
     _parallel_rollout(env, 200, rng)  # warm-up: compiled kernels, caches
-    single_s = _parallel_rollout(env, steps, rng)
+    single_s = min(_parallel_rollout(env, steps // REPEATS, rng) for _ in range(REPEATS))
     shares = _breakdown(env, min(steps, 1000), rng)
     cfg = env.unwrapped.core.cfg if hasattr(env, "unwrapped") else env.core.cfg
     original = sim.solve
     sim.solve = _runpp_solver(cfg)
     try:
-        baseline_s = _parallel_rollout(env, baseline_steps, rng)
+        baseline_s = min(_parallel_rollout(env, baseline_steps // REPEATS, rng)
+                         for _ in range(REPEATS))
     finally:
         sim.solve = original
     vec = gymnasium.make_vec("RHPC-Islanded-v0", num_envs=256,
@@ -352,10 +357,12 @@ def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
     acts = rng.uniform(-1, 1, (8,) + vec.action_space.shape).astype(np.float32)
     for k in range(10):
         vec.step(acts[k % 8])
-    start = time.perf_counter()
-    for k in range(vec_steps):
-        vec.step(acts[k % 8])
-    vec_s = (time.perf_counter() - start) / vec_steps
+    vec_s = np.inf
+    for _ in range(REPEATS):
+        start = time.perf_counter()
+        for k in range(vec_steps // REPEATS):
+            vec.step(acts[k % 8])
+        vec_s = min(vec_s, (time.perf_counter() - start) / (vec_steps // REPEATS))
     vec.close()
     return {
         "steps_per_s_single": 1.0 / single_s,

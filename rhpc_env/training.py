@@ -22,7 +22,12 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback
 
-from rhpc_env.atomic import atomic_save, atomic_write_bytes, atomic_write_json
+from rhpc_env.atomic import (
+    atomic_save,
+    atomic_write_bytes,
+    atomic_write_json,
+    remove_stale_temporaries,
+)
 from rhpc_env.config import ConfigError, build_dataclass, read_yaml, resolve_path
 
 
@@ -144,6 +149,8 @@ class AtomicCheckpoint(BaseCallback):
     def _on_training_start(self) -> None:
         done = self.model.num_timesteps
         self._next = (done // self.every + 1) * self.every
+        if self.folder.is_dir():  # a killed run may have left a half-written checkpoint
+            remove_stale_temporaries(self.folder)
 
     def _on_step(self) -> bool:
         if self.model.num_timesteps >= self._next:

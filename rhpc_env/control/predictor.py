@@ -167,6 +167,15 @@ def _step_links(value, fallback, age, fresh):  # pragma: no cover (compiled)
     return v, new_age
 
 
+@numba.njit(cache=True)
+def _lstm_start(value, fallback, age, fresh, h_old):  # pragma: no cover (compiled)
+    """The bookkeeping of an LSTM update in one call: :func:`_step_links` (the values used v
+    and the staleness), the estimate v everywhere (the recurrent links overwrite theirs) and
+    zero h, c like h_old."""
+    v, new_age = _step_links(value, fallback, age, fresh)
+    return v, new_age, v.copy(), np.zeros_like(h_old), np.zeros_like(h_old)
+
+
 @intrinsic
 def _fma(typingctx, a, b, c):  # pragma: no cover (compiled)
     """a * b + c rounded once (LLVM's fma), all of one float type."""
@@ -444,12 +453,11 @@ class LSTMPredictor(Predictor):
         # gate a contiguous row) and its gate rows staying in cache. The gates' matmul (BLAS)
         # and the tanh (SIMD) are numpy's: their float32 rounding is the cell's.
         w = self.weights
-        used = _used_values(state, value, fresh)
-        v, new_age = _step_links(*used)
-        last = np.ascontiguousarray(state.last, dtype=np.float64).reshape(-1, 2)
         h_old, c_old = (np.ascontiguousarray(a).reshape(-1, self._hid) for a in (state.h, state.c))
-        new_pred = v.copy()  # the estimate off the recurrent links: hold
-        h_new, c_new = np.zeros(h_old.shape, self.dtype), np.zeros(h_old.shape, self.dtype)
+        # off the recurrent links the estimate is the value used (hold) and h = c = 0
+        v, new_age, new_pred, h_new, c_new = _lstm_start(
+            *_used_values(state, value, fresh), h_old)
+        last = np.ascontiguousarray(state.last, dtype=np.float64).reshape(-1, 2)
         cells = self._recurrent_links(new_age.shape)
         v2, age1, pred2 = v.reshape(-1, 2), new_age.reshape(-1), new_pred.reshape(-1, 2)
         for c0, (u, t, c, tanh_c, h, head) in self._chunk_buffers(len(cells)):

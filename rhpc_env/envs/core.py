@@ -24,9 +24,10 @@ batch iterates until its slowest row converges). Per-env restarts use ``sim.rese
 Performance. One step is one ``sim.step`` on the whole batch plus a compiled kernel each for
 the attacker's injection, the defender's sigma, the rewards and each role's observation
 (:mod:`rhpc_env.envs.kernels`, numpy's arithmetic bit for bit; no Python loop over the batch;
-numpy's per-call overhead made those ~200 us of a B = 1 step). BLAS is limited to one
-thread inside ``reset``/``step`` (``blas_threads``; restored afterwards): OpenBLAS' threaded
-complex matmul on the power flow's small matrices is ~100x slower than the single-threaded one.
+numpy's per-call overhead made those ~200 us of a B = 1 step). From ``BLAS_BATCH`` sim rows
+on, BLAS is limited to one thread inside ``reset``/``step`` (``blas_threads``; restored
+afterwards): OpenBLAS' threaded complex matmul on the power flow's small matrices is ~100x
+slower than the single-threaded one.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from rhpc_env.config import ScenarioConfig, load_config
 from rhpc_env.control import attention as att
 from rhpc_env.envs import kernels
 from rhpc_env.envs.suite import NONE, AttackSuite, resolve_attack_names
+from rhpc_env.grid.powerflow import BLAS_BATCH
 
 ROLES = ("attacker", "defender")
 OBS_CLIP = 1e6
@@ -336,7 +338,10 @@ class RHPCCore:
                              "(twin=True)")
         self.R = 2 * b if self.twin else b
         self._attacked = np.concatenate([np.ones(b, bool), np.zeros(self.R - b, bool)])
-        self._blas = _BlasLimit(options.blas_threads)
+        # Below BLAS_BATCH rows the power flow runs compiled and the only BLAS call is the
+        # LSTM's small gate product, which OpenBLAS keeps on one thread: no limit needed
+        # (setting and restoring it costs ~8 us a step).
+        self._blas = _BlasLimit(options.blas_threads if self.R >= BLAS_BATCH else None)
 
         # Attacker slots: the fixed list of compromised links, or per_node per receiver.
         fdi = cfg.fdi

@@ -200,7 +200,7 @@ class RHPCParallelEnv(ParallelEnv):
     | false_alarm_cost  | 0.1      | defender penalty per false alarm                           |
     | freq_scale_hz     | 0.1      | frequency deviation that costs as much as 1.0 of band      |
     | twin              | None     | run the attack-free twin (None: when the attacker learns)  |
-    | blas_threads      | 1        | BLAS threads inside reset/step (None: leave as is)         |
+    | blas_threads      | 1        | BLAS threads in reset/step from 24 sim rows (None: as is)  |
 
     ``reset(options={"attack": name})`` forces the scripted attack of the episode (the index
     draw still happens, so the other draws stay those of the seed).

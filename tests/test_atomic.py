@@ -1,0 +1,37 @@
+"""Atomic writes: the file is the old one or the new one, and a killed write's temporary is
+cleared when a run resumes."""
+
+import os
+import tempfile
+
+import pytest
+
+from rhpc_env.atomic import atomic_save, atomic_write_json, remove_stale_temporaries
+
+
+def test_failed_save_keeps_the_old_file_and_leaves_nothing(tmp_path):
+    target = tmp_path / "report.json"
+    atomic_write_json(target, {"a": 1})
+
+    def broken(tmp):
+        with open(tmp, "w") as fh:
+            fh.write("{half")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        atomic_save(target, broken)
+    assert target.read_text().strip().startswith("{") and '"a": 1' in target.read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report.json"]
+
+
+def test_remove_stale_temporaries_only_removes_killed_writes(tmp_path):
+    # what a SIGKILL during atomic_save leaves: mkstemp's names, with and without a suffix
+    for prefix, suffix in ((".ckpt_000000512.zip.", ".zip"), (".latest.json.", "")):
+        fd, _ = tempfile.mkstemp(dir=tmp_path, prefix=prefix, suffix=suffix)
+        os.close(fd)
+    for keep in (".gitignore", "ckpt_000000256.zip", "latest.json", ".hidden"):
+        (tmp_path / keep).write_text("x")
+    removed = remove_stale_temporaries(tmp_path)
+    assert len(removed) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        ".gitignore", ".hidden", "ckpt_000000256.zip", "latest.json"]
