@@ -1,6 +1,6 @@
 """Record the golden rollouts of the simulator core: ``python tests/data/make_golden.py``.
 
-Writes ``tests/data/golden_core.npz``, which ``tests/test_core_golden.py`` compares the current
+Writes ``tests/data/golden_core.npz``, which ``tests/test_golden.py`` compares the current
 code against. Re-run it only when a change of the simulator's semantics is intended (and say so
 in the commit): it freezes what ``sim.step`` computes, so that optimisations can be checked to
 change nothing.

@@ -1,6 +1,6 @@
 """Record the golden rollouts of the env layer: ``python tests/data/make_golden_env.py``.
 
-Writes ``tests/data/golden_env.npz``, which ``tests/test_env_golden.py`` compares the current
+Writes ``tests/data/golden_env.npz``, which ``tests/test_golden.py`` compares the current
 code against: what the RL front ends return (observations, rewards, reward terms, episode ends)
 over random-action rollouts, so that an optimisation of the env layer (its kernels, the core's
 bookkeeping) can be checked to change nothing. Re-run it only when a change of the env's
