@@ -475,26 +475,21 @@ class LSTMPredictor(Predictor):
 
     def _recurrent_links(self, shape: tuple[int, ...]) -> np.ndarray:
         """Flat indices of the links of ``shape`` on which the recurrence runs (cached)."""
-        cells = self._cells.get(shape)
-        if cells is None:
+        def build() -> np.ndarray:
             if self.links is None:
-                cells = np.arange(int(np.prod(shape)), dtype=np.int64)
-            else:
-                if self.links.shape != shape[len(shape) - self.links.ndim:]:
-                    raise ValueError(f"links mask of shape {self.links.shape} does not fit "
-                                     f"states of shape {shape}")
-                cells = np.flatnonzero(np.broadcast_to(self.links, shape)).astype(np.int64)
-            if len(self._cells) >= 8:
-                self._cells.clear()
-            self._cells[shape] = cells = readonly(cells)
-        return cells
+                return readonly(np.arange(int(np.prod(shape)), dtype=np.int64))
+            if self.links.shape != shape[len(shape) - self.links.ndim:]:
+                raise ValueError(f"links mask of shape {self.links.shape} does not fit "
+                                 f"states of shape {shape}")
+            return readonly(np.flatnonzero(np.broadcast_to(self.links, shape)).astype(np.int64))
+
+        return _memo(self._cells, shape, build)
 
     def _chunk_buffers(self, m: int) -> list[tuple[int, tuple[np.ndarray, ...]]]:
         """For m links, each chunk's first link and its scratch arrays, reused across steps
         (fresh ones each step cost page faults): the cell inputs, the gate rows, c, tanh(c), h
         and the head's output, C-contiguous blocks of the chunk's width."""
-        chunks = self._scratch.get(m)
-        if chunks is None:
+        def build() -> list[tuple[int, tuple[np.ndarray, ...]]]:
             widths = _chunks(m)
             rows = (N_FEATURES + 1 + self._hid, 4 * self._hid, self._hid, self._hid, self._hid, 2)
             full = [np.empty(r * widths[0], dtype=self.dtype) for r in rows]
@@ -503,13 +498,23 @@ class LSTMPredictor(Predictor):
                 blocks = tuple(a[: r * n].reshape(r, n) for a, r in zip(full, rows, strict=True))
                 chunks.append((c0, blocks))
                 c0 += n
-            if len(self._scratch) >= 8:
-                self._scratch.clear()
-            self._scratch[m] = chunks
-        return chunks
+            return chunks
+
+        return _memo(self._scratch, m, build)
 
     def __getstate__(self) -> dict:
         return {**self.__dict__, "_scratch": {}, "_cells": {}}
+
+
+def _memo(cache: dict, key, build):
+    """``cache[key]``, built by ``build()`` on a miss; the cache holds at most 8 entries (a
+    process steps a few batch shapes; an env that keeps changing shape does not grow it)."""
+    value = cache.get(key)
+    if value is None:
+        if len(cache) >= 8:
+            cache.clear()
+        cache[key] = value = build()
+    return value
 
 
 def make_predictor(

@@ -365,8 +365,6 @@ class RHPCCore:
         # Defender links (receiver i, sender j) in row-major order of adj.
         self.link_recv, self.link_send = (a.astype(int) for a in np.nonzero(self.adj))
         self.E = len(self.link_recv)
-        self._link_flat = (np.arange(b)[:, None] * n * n
-                           + (self.link_recv * n + self.link_send)[None, :])
         self.sigma_ref = np.asarray(params.sigma, dtype=float)
         if options.sigma_max < self.sigma_ref.max():
             raise ValueError(f"sigma_max = {options.sigma_max} must be >= the scenario's sigma "
@@ -529,9 +527,8 @@ class RHPCCore:
             send = order.reshape(b, s)
             recv = np.broadcast_to(np.repeat(np.arange(n), per), (b, s))
         self.slot_recv, self.slot_send, self.slot_valid = recv, send, valid
-        self._slot_flat = np.arange(b)[:, None] * n * n + recv * n + send
         self._n_valid = np.maximum(valid.sum(axis=1), 1)
-        held = self.state.held[:b].reshape(-1, 2)[self._slot_flat]
+        held = self.state.held[:b].reshape(-1, 2)[np.arange(b)[:, None] * n * n + recv * n + send]
         if full:
             self._phi = np.zeros((b, s, 2))
             self._seen_true, self._seen_recv = held, held.copy()
@@ -656,7 +653,7 @@ class RHPCCore:
         :mod:`rhpc_env.envs.kernels`)."""
         b, st, src, opt = self.B, self.state, self._src, self.options
         low, high = self._bounds[role]
-        time = (st.k[:b], 1.0 / self.T, self.dt, _T_EPS, self.start_s)
+        time = (st.k[:b], 1.0 / self.T, self.injection_active())
         links = (src.fresh, src.residual, self._inv_std, st.detectors.g[:b], src.weights,
                  src.chi2, src.cusum, src.attention)
         if role == "attacker":

@@ -263,15 +263,16 @@ def _bounded(buf, low, high, out, bb):  # pragma: no cover (compiled)
 
 
 @numba.njit(cache=True)
-def _time_features(buf, at, k, inv_horizon, dt, t_eps, start_s):  # pragma: no cover
+def _time_features(buf, at, k, inv_horizon, active):  # pragma: no cover (compiled)
+    """k / T and the injection-active flag into buf[at], buf[at + 1]."""
     buf[at] = k * inv_horizon
-    buf[at + 1] = 1.0 if k * dt + t_eps >= start_s else 0.0
+    buf[at + 1] = 1.0 if active else 0.0
 
 
 @numba.njit(cache=True)
 def observe_attacker(seen_true, seen_recv, phi, inv_phi_max, recv, send, valid, fresh, residual,
                      inv_std, g, weights, alarm_chi2, alarm_cusum, alarm_attention, k,
-                     inv_horizon, dt, t_eps, start_s, global_at, full, x, act, ref, low,
+                     inv_horizon, active, global_at, full, x, act, ref, low,
                      high):  # pragma: no cover (compiled)
     """(B, dim) float32 attacker observations: per slot sent, received, phi / phi_max, the
     LINK_FIELDS, valid; time and active at ``global_at``; with ``full`` knowledge x and the
@@ -290,7 +291,7 @@ def observe_attacker(seen_true, seen_recv, phi, inv_phi_max, recv, send, valid, 
             _link_features(buf, at + 6, bb, recv[bb, q], send[bb, q], fresh, residual, inv_std,
                            g, weights, alarm_chi2, alarm_cusum, alarm_attention)
             buf[at + 13] = 1.0 if valid[bb, q] else 0.0
-        _time_features(buf, global_at, k[bb], inv_horizon, dt, t_eps, start_s)
+        _time_features(buf, global_at, k[bb], inv_horizon, active[bb])
         if full:
             at = global_at + 2
             for i in range(n):
@@ -306,7 +307,7 @@ def observe_attacker(seen_true, seen_recv, phi, inv_phi_max, recv, send, valid, 
 @numba.njit(cache=True)
 def observe_defender(x, act, ref, freq_dev, inv_freq_scale, used, adj, link_recv, link_send,
                      fresh, residual, inv_std, g, weights, alarm_chi2, alarm_cusum,
-                     alarm_attention, k, inv_horizon, dt, t_eps, start_s, low,
+                     alarm_attention, k, inv_horizon, active, low,
                      high):  # pragma: no cover (compiled)
     """(B, dim) float32 defender observations: per DG x, the spread max - min over x_i and the
     values it used for its neighbours, the activation; the reference and freq_dev /
@@ -336,6 +337,6 @@ def observe_defender(x, act, ref, freq_dev, inv_freq_scale, used, adj, link_recv
             _link_features(buf, at_link + 7 * q, bb, link_recv[q], link_send[q], fresh,
                            residual, inv_std, g, weights, alarm_chi2, alarm_cusum,
                            alarm_attention)
-        _time_features(buf, at_time, k[bb], inv_horizon, dt, t_eps, start_s)
+        _time_features(buf, at_time, k[bb], inv_horizon, active[bb])
         _bounded(buf, low, high, out, bb)
     return out
