@@ -22,11 +22,14 @@ from typing import Any, Literal, Union
 
 import yaml
 
+from rhpc_env.cyber.graph import build_graph
+from rhpc_env.errors import ConfigError
+
 N_BUS_CASE33BW = 33
 
-
-class ConfigError(ValueError):
-    """A configuration value is missing, of the wrong type or out of its allowed range."""
+MAX_EPISODE_STEPS = 1_000_000
+"""Longest episode (2.8 h at 10 ms): an episode's random draws (delays, losses, the load path)
+are sampled at reset, about 0.5 kB a step per microgrid (1 kB with the attacker's twin)."""
 
 
 @dataclass(frozen=True)
@@ -386,7 +389,8 @@ def _validate_dg(dg: DGConfig, path: str, min_base: float) -> None:
 def validate(cfg: ScenarioConfig) -> None:
     """Check every range and cross-field rule of a scenario; raise :class:`ConfigError`."""
     _check_positive(cfg.dt_s, "dt_s")
-    _check(cfg.episode_steps >= 1, "episode_steps", f"must be >= 1, got {cfg.episode_steps}")
+    _check(1 <= cfg.episode_steps <= MAX_EPISODE_STEPS, "episode_steps",
+           f"allowed range is [1, {MAX_EPISODE_STEPS}], got {cfg.episode_steps}")
     _check_positive(cfg.min_base, "min_base")
     _check(len(cfg.dgs) >= 1, "dgs", "at least one DG is required")
     seen_bus: dict[int, str] = {}
@@ -425,8 +429,6 @@ def validate(cfg: ScenarioConfig) -> None:
            f"allowed range is [1, 10000], got {pf.max_iter}")
     _validate_control(cfg)
     _validate_cyber(cfg)
-    from rhpc_env.cyber.graph import build_graph  # the graph module imports this one
-
     build_graph(cfg)  # Assumption 2: a ConfigError naming the unreachable DG
 
 
@@ -469,6 +471,11 @@ def _validate_cyber(cfg: ScenarioConfig) -> None:
     _check(0 <= fdi.per_node <= fdi.f, "fdi.per_node",
            f"allowed range is [0, f = {fdi.f}], got {fdi.per_node}")
     _check_nonnegative(fdi.start_s, "fdi.start_s")
+    if fdi.attack is not None and Path(fdi.attack).suffix not in (".yaml", ".yml"):
+        packaged = sorted(p.stem for p in (config_dir() / "attacks").glob("*.yaml"))
+        _check(fdi.attack in packaged, "fdi.attack",
+               f"unknown attack {fdi.attack!r}; packaged attacks are {packaged} (or give a path "
+               "to a YAML file)")
     for i, (src, dst) in enumerate(fdi.links or ()):
         _check(src in names and dst in names, f"fdi.links[{i}]",
                f"({src!r}, {dst!r}) must name two DGs; DGs are {names}")
@@ -507,11 +514,21 @@ def _validate_load(load: LoadConfig) -> None:
 
 
 def config_dir() -> Path:
-    """The ``configs/`` folder: beside the package in a checkout, else ``rhpc_env.configs``."""
-    checkout = Path(__file__).resolve().parent.parent / "configs"
-    if checkout.is_dir():
-        return checkout
-    return Path(str(resources.files("rhpc_env.configs")))
+    """The packaged ``configs/`` folder, a real directory.
+
+    An install (wheel or editable) maps ``configs/`` to the regular package ``rhpc_env.configs``,
+    whose folder this is; a bare source tree on ``sys.path`` has no such package, so there it is
+    the ``configs/`` beside ``rhpc_env/``. Anything but a folder on disk (a zip import) raises
+    :class:`ConfigError`.
+    """
+    try:
+        folder = resources.files("rhpc_env.configs")
+    except ModuleNotFoundError:
+        folder = Path(__file__).resolve().parent.parent / "configs"
+    if not isinstance(folder, Path) or not folder.is_dir():
+        raise ConfigError(f"the packaged configs are not a folder on disk: {folder!r}; "
+                          "reinstall rhpc-env or pass YAML paths")
+    return folder
 
 
 def scenario_from_dict(data: Any) -> ScenarioConfig:
@@ -546,7 +563,8 @@ def read_yaml(path: Path) -> Any:
 def load_config(name_or_path: str | Path = "islanded") -> ScenarioConfig:
     """Load and validate a scenario: a packaged name (``islanded``, ``grid_connected``) or a path.
 
-    A relative ``load.csv_path`` is resolved against the YAML file's folder.
+    A relative ``load.csv_path`` or ``fdi.attack`` YAML path is resolved against the YAML
+    file's folder.
     """
     path = resolve_path(name_or_path)
     cfg = scenario_from_dict(read_yaml(path))
@@ -555,4 +573,9 @@ def load_config(name_or_path: str | Path = "islanded") -> ScenarioConfig:
         cfg = dataclasses.replace(
             cfg, load=dataclasses.replace(cfg.load, csv_path=str(path.parent / csv))
         )
+    attack = cfg.fdi.attack
+    if attack is not None and Path(attack).suffix in (".yaml", ".yml"):
+        attack_path = Path(attack) if Path(attack).is_absolute() else path.parent / attack
+        _check(attack_path.is_file(), "fdi.attack", f"file {str(attack_path)!r} does not exist")
+        cfg = cfg.replace(fdi=dataclasses.replace(cfg.fdi, attack=str(attack_path)))
     return cfg

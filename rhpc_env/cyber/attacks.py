@@ -59,6 +59,9 @@ from rhpc_env.config import (
 )
 
 EXP_CAP = 1e12  # magnitude cap of the exponential attack, so that phi stays finite
+MAX_RECORD_S = 60.0
+"""Longest replay recording: the buffer holds every link's packets for record_s / dt steps
+(0.4 kB a step per microgrid: 2.4 MB at 60 s and 10 ms)."""
 _T_EPS = 1e-9  # tolerance on t >= start_s (t = k * dt is a float product)
 
 AttackKind = Literal["bias", "ramp", "sinusoid", "exponential", "replay", "covert"]
@@ -126,8 +129,8 @@ def validate_attack(cfg: AttackConfig) -> None:
            f"must be a finite number >= 0, got {cfg.b_per_s}")
     _check(math.isfinite(cfg.freq_hz) and cfg.freq_hz > 0, "freq_hz",
            f"must be a finite number > 0, got {cfg.freq_hz}")
-    _check(math.isfinite(cfg.record_s) and cfg.record_s > 0, "record_s",
-           f"must be a finite number > 0, got {cfg.record_s}")
+    _check(0 < cfg.record_s <= MAX_RECORD_S, "record_s",
+           f"allowed range is (0, {MAX_RECORD_S}] s, got {cfg.record_s}")
     _check(0 < cfg.margin < 1, "margin", f"allowed range is (0, 1), got {cfg.margin}")
     if cfg.max_abs is not None:
         _check(math.isfinite(cfg.max_abs) and cfg.max_abs > 0, "max_abs",
@@ -160,8 +163,12 @@ def load_attack(name_or_path: str | Path) -> AttackConfig:
 
 
 def list_attacks() -> list[str]:
-    """Names of the packaged attacks in ``configs/attacks/``, sorted."""
-    return sorted(p.stem for p in (config_dir() / "attacks").glob("*.yaml"))
+    """Names of the packaged attacks in ``configs/attacks/``, sorted; none is a broken install."""
+    folder = config_dir() / "attacks"
+    names = sorted(p.stem for p in folder.glob("*.yaml"))
+    if not names:
+        raise ConfigError(f"no packaged attacks in {folder}; reinstall rhpc-env")
+    return names
 
 
 def covert_rate(cfg: AttackConfig, detector: DetectorConfig) -> np.ndarray:

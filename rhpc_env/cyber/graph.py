@@ -20,10 +20,14 @@ when the graph is (2F + 1)-robust.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from rhpc_env.config import ConfigError, ScenarioConfig
+from rhpc_env.errors import ConfigError
+
+if TYPE_CHECKING:
+    from rhpc_env.config import ScenarioConfig
 
 MAX_BRUTE_FORCE_NODES = 12
 
