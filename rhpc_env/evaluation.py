@@ -83,7 +83,9 @@ def _policy(core: RHPCCore, role: str, name: str, model: str | None) -> Policy:
     from agents import NoAttack, ReferenceDefender, ScriptedAttackPolicy, load_sb3_policy
 
     if model is not None:
-        return load_sb3_policy(model, deterministic=True)
+        policy = load_sb3_policy(model, deterministic=True)
+        check_model_fits(policy, core, role, model)
+        return policy
     if role == "defender":
         return ReferenceDefender(core)
     if name == "none":
@@ -97,9 +99,46 @@ def options_path(model_path: str | Path) -> Path:
     return path.with_name(f"{path.stem}.env.json")
 
 
-def save_options(model_path: str | Path, options: EnvOptions) -> None:
-    """Record the env options a model was trained with (its observation and action spaces)."""
-    atomic_write_json(options_path(model_path), dataclasses.asdict(options))
+def save_options(model_path: str | Path, options: EnvOptions, role: str | None = None) -> None:
+    """Record the env options a model was trained with (its observation and action spaces)
+    and, when given, the role it plays."""
+    record = dataclasses.asdict(options)
+    if role is not None:
+        record["role"] = role
+    atomic_write_json(options_path(model_path), record)
+
+
+def saved_options(model_path: str | Path) -> dict[str, Any]:
+    """The recorded env options of a model ({} when it has none)."""
+    path = options_path(model_path)
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _describe(role: str | None, options: dict[str, Any]) -> str:
+    if role == "attacker":
+        return f"attacker, knowledge={options.get('knowledge', 'links')}"
+    if role == "defender":
+        return f"defender, sigma_per_node={options.get('sigma_per_node', False)}"
+    return "role not recorded"
+
+
+def check_model_fits(policy: Any, core: RHPCCore, role: str, model_path: str | Path) -> None:
+    """Raise a ValueError, naming both sides, when a trained model does not fit ``role``'s
+    spaces in ``core``: another role, or observations or actions of another size."""
+    saved = saved_options(model_path)
+    trained_as = saved.get("role")
+    if trained_as is not None and trained_as != role:
+        raise ValueError(f"{model_path} is a trained {trained_as} model; it cannot play the "
+                         f"{role}")
+    env_opts = dataclasses.asdict(core.options)
+    for what, ours, theirs in (
+            ("an observation", policy.observation_space, core.observation_spaces[role]),
+            ("an action", policy.action_space, core.action_spaces[role])):
+        if ours.shape != theirs.shape:
+            raise ValueError(
+                f"{model_path}: this model expects {what} of {int(np.prod(ours.shape))} values "
+                f"({_describe(trained_as, saved)}); this env gives "
+                f"{int(np.prod(theirs.shape))} ({_describe(role, env_opts)})")
 
 
 def model_options(options: EnvOptions, *model_paths: str | None) -> EnvOptions:
@@ -109,8 +148,8 @@ def model_options(options: EnvOptions, *model_paths: str | None) -> EnvOptions:
             "defender": ("sigma_max", "sigma_per_node", "false_alarm_cost")}
     changes: dict[str, Any] = {}
     for role, path in zip(("attacker", "defender"), model_paths, strict=True):
-        if path is not None and options_path(path).is_file():
-            saved = json.loads(options_path(path).read_text())
+        if path is not None:
+            saved = saved_options(path)
             changes.update({k: saved[k] for k in keys[role] if k in saved})
     return dataclasses.replace(options, **changes)
 

@@ -33,6 +33,7 @@ values clipped to +-``VALUE_LIMIT``) and the LSTM's normalised inputs are clippe
 from __future__ import annotations
 
 import dataclasses
+import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
@@ -435,7 +436,7 @@ class LSTMPredictor(Predictor):
         # Features u = clip(raw * gain + offset) with raw = [v, d, min(age, age_max)].
         self._gain = np.concatenate([1 / w.v_std, 1 / w.d_std, [1 / w.age_max]])
         self._offset = np.concatenate([-w.v_mean / w.v_std, [0.0, 0.0, 0.0]])
-        self._scratch: dict[int, tuple] = {}
+        self._local = threading.local()  # per-thread scratch: envs may step in several threads
         self._cells: dict[tuple[int, ...], np.ndarray] = {}
 
     def init_state(self, shape: tuple[int, ...], x0: np.ndarray) -> PredictorState:
@@ -488,7 +489,8 @@ class LSTMPredictor(Predictor):
     def _chunk_buffers(self, m: int) -> list[tuple[int, tuple[np.ndarray, ...]]]:
         """For m links, each chunk's first link and its scratch arrays, reused across steps
         (fresh ones each step cost page faults): the cell inputs, the gate rows, c, tanh(c), h
-        and the head's output, C-contiguous blocks of the chunk's width."""
+        and the head's output, C-contiguous blocks of the chunk's width. The buffers are the
+        calling thread's own, so that envs sharing this predictor may step in parallel threads."""
         def build() -> list[tuple[int, tuple[np.ndarray, ...]]]:
             widths = _chunks(m)
             rows = (N_FEATURES + 1 + self._hid, 4 * self._hid, self._hid, self._hid, self._hid, 2)
@@ -500,10 +502,13 @@ class LSTMPredictor(Predictor):
                 c0 += n
             return chunks
 
-        return _memo(self._scratch, m, build)
+        return _memo(self._local.__dict__.setdefault("scratch", {}), m, build)
 
     def __getstate__(self) -> dict:
-        return {**self.__dict__, "_scratch": {}, "_cells": {}}
+        return {**self.__dict__, "_local": None, "_cells": {}}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state, _local=threading.local())
 
 
 def _memo(cache: dict, key, build):

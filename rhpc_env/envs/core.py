@@ -34,19 +34,20 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from gymnasium import spaces
+from gymnasium import logger, spaces
 from gymnasium.utils import seeding
 
 from rhpc_env import sim
-from rhpc_env.config import ScenarioConfig, load_config
+from rhpc_env.config import MAX_EPISODE_STEPS, ScenarioConfig, load_config
 from rhpc_env.control import attention as att
 from rhpc_env.envs import kernels
 from rhpc_env.envs.suite import NONE, AttackSuite, resolve_attack_names
@@ -59,9 +60,13 @@ TERM_CLIP = 10.0
 """Every non-negative reward term is clipped to [0, TERM_CLIP] (NaN -> TERM_CLIP)."""
 PHI_CAP = 1e15
 """The learned attacker's injection is clipped to +-PHI_CAP (x units)."""
+MAX_DRAW_BYTES = 16 * 2**30
+"""Most memory the batch's per-episode random draws (delays, losses, load paths) may take."""
 _T_EPS = 1e-9
 
 _USE_CONFIG = "config"
+RESET_OPTIONS = ("attack",)
+"""The keys of ``reset(options=...)`` the core reads (the vector envs add ``reset_mask``)."""
 
 
 @dataclass(frozen=True)
@@ -85,6 +90,18 @@ class EnvOptions:
     twin: bool | None = None
     blas_threads: int | None = 1
 
+    @classmethod
+    def from_kwargs(cls, **kwargs: Any) -> EnvOptions:
+        """The options from an env constructor's keyword arguments; an unknown name is a
+        TypeError listing the options (and the closest one, for a typo)."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        for key in kwargs:
+            if key not in names:
+                close = difflib.get_close_matches(key, names, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise TypeError(f"unknown env option {key!r}{hint}; the options are {names}")
+        return cls(**kwargs)
+
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
             value = getattr(self, name)
@@ -106,8 +123,9 @@ class EnvOptions:
             raise ValueError(f"predictor must be None, 'hold' or 'lstm', got {self.predictor!r}")
         if self.blas_threads is not None and int(self.blas_threads) < 1:
             raise ValueError(f"blas_threads must be None or >= 1, got {self.blas_threads!r}")
-        if self.episode_steps is not None and int(self.episode_steps) < 1:
-            raise ValueError(f"episode_steps must be None or >= 1, got {self.episode_steps!r}")
+        if self.episode_steps is not None and not 1 <= int(self.episode_steps) <= MAX_EPISODE_STEPS:
+            raise ValueError(f"episode_steps must be None or in [1, {MAX_EPISODE_STEPS}], got "
+                             f"{self.episode_steps!r}")
         if not isinstance(self.attacks, (str, type(None))):
             object.__setattr__(self, "attacks", tuple(self.attacks))
         links = self.compromised_links
@@ -116,12 +134,13 @@ class EnvOptions:
                 self, "compromised_links", tuple((str(a), str(b)) for a, b in links))
 
 
-def resolve_config(config: str | Path | ScenarioConfig, options: EnvOptions) -> ScenarioConfig:
+def resolve_config(cfg: ScenarioConfig, options: EnvOptions) -> ScenarioConfig:
     """The scenario with the options that change it applied (validated).
 
-    ``fdi.attack`` is cleared: scripted attacks are run by the core's :class:`AttackSuite`.
+    ``fdi.attack`` is cleared: scripted attacks are run by the core's :class:`AttackSuite`
+    (whose names :func:`rhpc_env.envs.suite.resolve_attack_names` takes from the scenario
+    before this).
     """
-    cfg = config if isinstance(config, ScenarioConfig) else load_config(config)
     fdi = cfg.fdi
     if options.compromised_links != _USE_CONFIG:
         fdi = dataclasses.replace(fdi, links=options.compromised_links)
@@ -192,6 +211,29 @@ def sigma_to_action(sigma: np.ndarray, sigma_ref: np.ndarray, sigma_max: float) 
         span = sigma_max - ref
         high = np.where(span > 0, (s - ref) / np.where(span > 0, span, 1.0), 0.0)
     return np.clip(np.where(s <= ref, low, high), -1.0, 1.0)
+
+
+def reset_options(options: Any, allowed: Sequence[str]) -> dict[str, Any]:
+    """``reset(options=...)`` as a dict: None -> {}; anything but a mapping is a TypeError.
+
+    An unknown key close to an allowed one (a typo, ``"atack"``) is a ValueError naming both;
+    any other unknown key is ignored with a warning (PettingZoo's API test passes
+    ``{"options": 1}`` and expects it to be accepted, as Gymnasium envs do).
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise TypeError(f"reset options must be a dict (keys {list(allowed)}) or None, got "
+                        f"{type(options).__name__} {options!r}")
+    for key in options:
+        if key in allowed:
+            continue
+        close = difflib.get_close_matches(str(key), allowed, n=1, cutoff=0.6)
+        if close:
+            raise ValueError(f"unknown reset option {key!r} (did you mean {close[0]!r}?); "
+                             f"allowed keys are {list(allowed)}")
+        logger.warn(f"reset option {key!r} is not used; the allowed keys are {list(allowed)}")
+    return dict(options)
 
 
 def flat_action(action: Any, batch: int, size: int, role: str) -> np.ndarray:
@@ -312,7 +354,8 @@ class RHPCCore:
         self.learners = learners
         self.attacker_learns = "attacker" in learners
         self.defender_learns = "defender" in learners
-        self.cfg = cfg = resolve_config(config, options)
+        scenario = config if isinstance(config, ScenarioConfig) else load_config(config)
+        self.cfg = cfg = resolve_config(scenario, options)
         self.params = params = cached_params(cfg, options.predictor or cfg.control.predictor)
         self.B = b = int(num_envs)
         self.N = n = cfg.n_dg
@@ -325,7 +368,7 @@ class RHPCCore:
         # Who attacks: the learner (external injections) or a suite of scripted attacks.
         self.suite: AttackSuite | None = None
         if not self.attacker_learns:
-            names = resolve_attack_names(options.attacks, cfg)
+            names = resolve_attack_names(options.attacks, scenario)
             if any(name != NONE for name in names):
                 self.suite = AttackSuite(names, cfg)
                 self.params = params = dataclasses.replace(params, attack=self.suite)
@@ -337,6 +380,12 @@ class RHPCCore:
             raise ValueError("the learning attacker's reward needs the attack-free twin "
                              "(twin=True)")
         self.R = 2 * b if self.twin else b
+        draw_bytes = self.R * self.T * (9 * n * n + 17)  # int64 delays, bool losses, load path
+        if draw_bytes > MAX_DRAW_BYTES:
+            raise ValueError(
+                f"num_envs = {b} x episode_steps = {self.T} needs {draw_bytes / 2**30:.1f} GiB "
+                f"for the episodes' random draws, over the {MAX_DRAW_BYTES / 2**30:.0f} GiB limit:"
+                " use fewer envs or shorter episodes")
         self._attacked = np.concatenate([np.ones(b, bool), np.zeros(self.R - b, bool)])
         # Below BLAS_BATCH rows the power flow runs compiled and the only BLAS call is the
         # LSTM's small gate product, which OpenBLAS keeps on one thread: no limit needed
@@ -476,20 +525,21 @@ class RHPCCore:
         if mask.any():
             self._restart(mask, options)
 
-    def _restart(self, mask: np.ndarray, options: dict[str, Any] | None) -> None:
+    def _restart(self, mask: np.ndarray, options: Mapping[str, Any] | None) -> None:
+        options = reset_options(options, RESET_OPTIONS)
         b = self.B
         if any(self.rngs[i] is None for i in np.flatnonzero(mask)):
             self.seed([None] * b)
         idx = np.flatnonzero(mask)
         rngs = [self.rngs[i] for i in idx]
         kinds = np.zeros(len(idx), dtype=np.int64)
-        if self.suite is None and (options or {}).get("attack") is not None:
+        if self.suite is None and options.get("attack") is not None:
             raise ValueError("options['attack'] needs a scripted attacker (the attacker role is "
                              "learning, or attacks='none')")
         if self.suite is not None:
             if self.suite.k > 1:
                 kinds = np.array([int(r.integers(self.suite.k)) for r in rngs], dtype=np.int64)
-            forced = (options or {}).get("attack")
+            forced = options.get("attack")
             if forced is not None:
                 if forced not in self.suite.names:
                     raise ValueError(f"options['attack'] = {forced!r} is not one of the "
@@ -763,6 +813,7 @@ def spec_table(core: RHPCCore, role: str) -> str:
 __all__ = [
     "OBS_CLIP",
     "PHI_CAP",
+    "RESET_OPTIONS",
     "ROLES",
     "TERM_CLIP",
     "LINK_FIELDS",
@@ -773,6 +824,7 @@ __all__ = [
     "action_to_sigma",
     "cached_params",
     "flat_action",
+    "reset_options",
     "resolve_config",
     "row_info",
     "sigma_to_action",

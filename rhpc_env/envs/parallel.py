@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -203,7 +204,10 @@ class RHPCParallelEnv(ParallelEnv):
     | blas_threads      | 1        | BLAS threads in reset/step from 24 sim rows (None: as is)  |
 
     ``reset(options={"attack": name})`` forces the scripted attack of the episode (the index
-    draw still happens, so the other draws stay those of the seed).
+    draw still happens, so the other draws stay those of the seed). Options that are not a dict
+    are a TypeError, a misspelt key (``"atack"``) a ValueError naming the allowed keys, any other
+    unknown key is ignored with a warning. ``step`` takes a dict {agent: action}; anything else
+    is a TypeError.
 
     ## Version history
 
@@ -231,7 +235,8 @@ class RHPCParallelEnv(ParallelEnv):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
-        self.core = RHPCCore(config, 1, learners=tuple(agents), options=EnvOptions(**options))
+        self.core = RHPCCore(config, 1, learners=tuple(agents),
+                             options=EnvOptions.from_kwargs(**options))
         self.possible_agents = list(self.core.learners)
         self.agents: list[str] = []
         self.render_mode = render_mode
@@ -283,6 +288,9 @@ class RHPCParallelEnv(ParallelEnv):
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
             raise RuntimeError("the episode is over (no live agents): call reset()")
+        if not isinstance(actions, Mapping):
+            raise TypeError(f"actions must be a dict {{agent: action}} for the agents "
+                            f"{self.agents}, got {type(actions).__name__}")
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"missing actions for {missing}; every live agent acts each step")

@@ -48,7 +48,7 @@ class _RoleEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
-        opts = EnvOptions(**{**self.default_options, **options})
+        opts = EnvOptions.from_kwargs(**{**self.default_options, **options})
         self.core = RHPCCore(config, 1, learners=(self.role,), options=opts)
         self.observation_space = self.core.observation_spaces[self.role]
         self.action_space = self.core.action_spaces[self.role]

@@ -33,7 +33,7 @@ from gymnasium.vector.utils import batch_space
 from stable_baselines3.common.vec_env import VecEnv
 
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.envs.core import EnvOptions, RHPCCore
+from rhpc_env.envs.core import RESET_OPTIONS, EnvOptions, RHPCCore, reset_options
 
 
 def _seeds(seed: int | list[int | None] | None, n: int) -> list[int | None]:
@@ -84,7 +84,7 @@ class _RoleVectorEnv(VectorEnv):
         render_mode: str | None = None,
         **options: Any,
     ) -> None:
-        opts = EnvOptions(**{**self.default_options, **options})
+        opts = EnvOptions.from_kwargs(**{**self.default_options, **options})
         self.core = RHPCCore(config, num_envs, learners=(self.role,), options=opts)
         self.num_envs = num_envs
         self.max_episode_steps = int(max_episode_steps or self.core.T)
@@ -113,7 +113,8 @@ class _RoleVectorEnv(VectorEnv):
         seed: int | list[int | None] | None = None,
         options: dict[str, Any] | None = None,
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        mask = None if options is None else options.get("reset_mask")
+        options = reset_options(options, (*RESET_OPTIONS, "reset_mask"))
+        mask = options.pop("reset_mask", None)
         if mask is not None:  # AutoresetMode.DISABLED: restart the masked members only
             mask = np.asarray(mask, dtype=bool)
             seeds = _seeds(seed, self.num_envs)
@@ -221,7 +222,7 @@ class RHPCVecEnv(VecEnv):
         defaults = {"attacks": "suite"} if role == "defender" else {}
         self.role = role
         self.core = RHPCCore(config, num_envs, learners=(role,),
-                             options=EnvOptions(**{**defaults, **options}))
+                             options=EnvOptions.from_kwargs(**{**defaults, **options}))
         self.max_episode_steps = int(max_episode_steps or self.core.T)
         _warn_horizon(self.max_episode_steps, self.core.T)
         self.infos_mode = infos

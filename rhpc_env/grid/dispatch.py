@@ -10,7 +10,14 @@ Two methods (``tertiary.method``):
   ``cost_c1_per_mwh``, ``cost_c2_per_mw2h``, plus a small ``Q_COST`` on Q^2 so that reactive
   output is spread; the PCC import at ``PCC_COST_PER_MWH``) within the table's limits and the
   feeder's voltage limits. Islanded, the OPF balances load plus losses with no PCC: the
-  reference GFM stands in for the slack and carries its own cost and limits.
+  reference GFM stands in for the slack and carries its own cost and limits. Its reactive
+  output is not the OPF's to choose: the OPF holds the reference bus at ``slack_vm_pu``, which
+  fixes the reference GFM's Q (0.012 MVAr on the default feeder, against 1.36 MVAr for DG3),
+  while in the islanded microgrid the GFMs share reactive power by their Q-V droop. So the
+  GFMs' total Q from the OPF is split among them by droop (in proportion to
+  1 / ``droop_q_pu_per_mvar``), as the power flow would share it. Without that split the
+  reference GFM's base is 100x smaller than the other's, its standardized increment
+  x_Q = dQ / Q_DG swings by hundreds and every episode collapses within 0.2 s.
 
 Either way a base |P_DG| or |Q_DG| below ``min_base`` (the standardized increment would blow up)
 or an infeasible OPF raises :class:`DispatchError`.
@@ -23,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandapower as pp
 
-from rhpc_env.config import ScenarioConfig
+from rhpc_env.config import ConfigError, ScenarioConfig
 from rhpc_env.grid.network import make_net
 from rhpc_env.grid.powerflow import FeederModel, build_feeder, solve
 
@@ -31,8 +38,9 @@ PCC_COST_PER_MWH = 30.0
 Q_COST = 1.0  # small quadratic cost on reactive output, so the OPF spreads Q instead of piling it
 
 
-class DispatchError(RuntimeError):
-    """The tertiary dispatch has no feasible or usable solution for this scenario."""
+class DispatchError(ConfigError, RuntimeError):
+    """The tertiary dispatch has no feasible or usable solution for this scenario (a
+    :class:`ConfigError`: raised when an env or a simulation is built, never inside a step)."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +66,8 @@ def dispatch(
     q_load = feeder.base_q_load_mvar if q_load_mvar is None else q_load_mvar
     if cfg.tertiary.method == "opf":
         p, q = _opf_setpoints(cfg, p_load, q_load)
+        if cfg.islanded:
+            q = droop_split_q(cfg, q)
     else:
         p = np.array([dg.p_mw for dg in cfg.dgs])
         q = np.array([dg.q_mvar for dg in cfg.dgs])
@@ -80,6 +90,16 @@ def _check_bases(cfg: ScenarioConfig, out: Dispatch) -> None:
                     f"{out.method} dispatch gives {dg.name} {name} = {value:.4g}, below "
                     f"min_base = {cfg.min_base}; the standardized increment needs a larger base"
                 )
+
+
+def droop_split_q(cfg: ScenarioConfig, q_mvar: np.ndarray) -> np.ndarray:
+    """``q_mvar`` (n_dg,) with the GFMs' total split among them by their Q-V droop
+    (shares proportional to 1 / ``droop_q_pu_per_mvar``); the GFLs' values unchanged."""
+    gfm = np.array([dg.kind == "gfm" for dg in cfg.dgs])
+    weight = np.array([1.0 / dg.droop_q_pu_per_mvar for dg in cfg.dgs])[gfm]
+    out = np.array(q_mvar, dtype=float)
+    out[gfm] = out[gfm].sum() * weight / weight.sum()
+    return out
 
 
 def _opf_setpoints(

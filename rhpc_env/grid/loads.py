@@ -9,7 +9,8 @@ value is held.
 * ``ou``: Ornstein-Uhlenbeck, x(k+1) = x(k) + clip(-theta x dt + sigma sqrt(dt) n(k), +-max_step);
   the clip is the paper's Assumption 1 (bounded load rate).
 * ``ramp+ou``: the two summed (Assumption 1 then holds with the ramp's slope added).
-* ``csv``: a file with a header ``t_s,dp_mw,dq_mvar``, linearly interpolated.
+* ``csv``: a file whose header names the columns ``t_s``, ``dp_mw``, ``dq_mvar`` (any order),
+  linearly interpolated.
 * ``none``: zero.
 
 The total is spread over the buses in proportion to their forecast base load (P by the P share,
@@ -44,17 +45,27 @@ def ou_profile(ou: OUConfig, n_steps: int, dt: float, rng: np.random.Generator) 
     return out
 
 
+CSV_COLUMNS = ("t_s", "dp_mw", "dq_mvar")
+
+
 def read_csv_profile(path: str | Path) -> np.ndarray:
-    """(n, 3) rows (t_s, dp_mw, dq_mvar) of a CSV profile, validated."""
+    """(n, 3) rows (t_s, dp_mw, dq_mvar) of a CSV profile, its columns found by the header's
+    names (in any order), validated."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"load.csv_path: file {str(path)!r} does not exist")
+    with path.open() as f:
+        header = [name.strip() for name in f.readline().split(",")]
+    if sorted(header) != sorted(CSV_COLUMNS):
+        raise ConfigError(f"load.csv_path: {path} needs a header line naming the columns "
+                          f"{','.join(CSV_COLUMNS)} (in any order), got {','.join(header)!r}")
     try:
-        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2,
+                          usecols=[header.index(name) for name in CSV_COLUMNS])
     except ValueError as err:
-        raise ConfigError(f"load.csv_path: {path} is not numeric CSV with a header: {err}") from err
-    if data.shape[1] != 3 or len(data) < 1:
-        raise ConfigError(f"load.csv_path: {path} needs columns t_s,dp_mw,dq_mvar")
+        raise ConfigError(f"load.csv_path: {path} is not numeric CSV: {err}") from err
+    if len(data) < 1:
+        raise ConfigError(f"load.csv_path: {path} has a header but no rows")
     if not np.isfinite(data).all():
         raise ConfigError(f"load.csv_path: {path} holds non-finite values")
     if np.any(np.diff(data[:, 0]) <= 0):

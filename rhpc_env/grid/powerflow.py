@@ -35,7 +35,7 @@ import numba
 import numpy as np
 import pandapower as pp
 
-from rhpc_env.config import ScenarioConfig
+from rhpc_env.config import ConfigError, ScenarioConfig
 from rhpc_env.grid.network import make_net
 
 
@@ -110,7 +110,14 @@ class PowerFlowResult:
 def build_feeder(cfg: ScenarioConfig) -> FeederModel:
     """The power-flow parameters of a scenario, with pandapower's own admittance matrix."""
     net = make_net(cfg)
-    pp.runpp(net, numba=False)
+    try:
+        pp.runpp(net, numba=False)
+    except pp.LoadflowNotConverged as err:
+        raise ConfigError(
+            f"network: pandapower's power flow of the feeder at the forecast load does not "
+            f"converge (network.load_scale = {cfg.network.load_scale}, total load "
+            f"{net.load.p_mw.sum():.3g} MW / {net.load.q_mvar.sum():.3g} MVAr); lower "
+            "network.load_scale") from err
     ppc = net._ppc["internal"]
     lookup = net._pd2ppc_lookups["bus"]
     n_bus = len(net.bus)
