@@ -1,0 +1,606 @@
+"""Primary dynamics: an RMS (phasor) model of droop/VSM grid-forming and lagged grid-following DGs.
+
+``../shared/DESIGN.md`` section 2b. B microgrids are integrated at once, ``substeps`` sub-steps of
+h = dt / substeps per secondary step, with the network algebraic at every sub-step. This module
+stands alone (params, state, pure functions); the simulator does not call it yet.
+
+Units: powers in MW / MVAr (network solve in pu on the feeder's ``sn_mva`` = 10 MVA), voltages in
+pu of 12.66 kV, angles in rad, frequency deviations in Hz (nominal f_0 = 60 Hz for case33bw; only
+deviations enter the equations), times in s. ``m_p`` is ``DGConfig.droop_p_hz_per_mw`` (Hz of
+frequency per MW of power; 0.5 Hz/MW is 0.83 % droop on a 1 MVA unit at 60 Hz) and ``n_q`` is
+``DGConfig.droop_q_pu_per_mvar`` (pu of voltage per MVAr; 0.05 pu/MVAr is 5 % on 1 MVA).
+
+Grid-forming DG i (droop with a low-pass power filter, i.e. a virtual synchronous machine with
+inertia M = tau_f / m_p and damping D = 1 / m_p; D'Arco and Suul 2014, Schiffer et al. 2014)::
+
+    tau_f dP_m/dt = P_e - P_m,            tau_f dQ_m/dt = Q_e - Q_m,
+    Delta f_i = m_p (P_set - P_m),        omega_i = omega_0 + 2 pi Delta f_i,
+    d delta/dt = omega_i - omega_frame,   |E| = V_0 + n_q (Q_set - Q_m),  E = |E| exp(j delta),
+
+E behind the coupling reactance X_c (``x_c_pu`` on the DG's rating, |P_DG + j Q_DG| of its table
+setpoints): I = (E - V) / (j X_c), S_e = P_e + j Q_e = V conj(I) measured at the DG's bus. With
+``current_limit_pu`` set, |I| is capped at that multiple of rated current (rating / 1 pu): the
+source keeps its current's angle and the cap is reported per GFM (``current_limited``). V_0 is the
+Q-V droop's no-load voltage, held per row and set by :func:`initialise` so that the start is an
+equilibrium.
+
+Grid-following DG i: a current source behind a first-order inner loop, tau_gfl dP/dt =
+clip(P_cmd) - P (same for Q) into its P and Q limits; a PQ injection at its bus. PLL not modelled.
+
+Network (algebraic, every stage): loads and GFLs are constant-power injections, each GFM a Norton
+equivalent (current E / (j X_c) into its bus, 1 / (j X_c) added to its Ybus diagonal, pandapower's
+Ybus otherwise). Grid-connected, bus 0 (PCC) is an infinite bus (|V| = ``network.slack_vm_pu``,
+angle 0, omega_frame = omega_0); islanded there is no slack: every bus voltage is unknown, the
+frame rotates with the reference GFM (omega_frame = omega_ref, so delta_ref = 0; bus angles are
+reported in that frame). The voltages of the unknown buses solve the Z-bus fixed point
+
+    V = Z (I_E + I_PCC + conj(S / V)),   Z = Y_aug^-1,   I_E = E / (j X_c) at the GFM buses,
+
+with I_PCC = -Y_aug[:, PCC] V_PCC (0 islanded) and S the constant-power injections, to
+``powerflow.tol_pu`` on the voltage update, warm-started from the last stage (the predictor stage
+from V(t) + (V(t) - V(t - h)), O(h^2) off). Z is applied through the LDL^T factors of Y_aug in a
+minimum-degree order, which on the radial feeder eliminates leaves first and has no fill-in:
+O(n) per iteration instead of a dense O(n^2) product. A capped GFM adds the correction current
+I (cap / |I| - 1) inside the same iteration, which then converges more slowly (about 20
+iterations instead of 3-5). A row whose fixed point fails (iteration cap, NaN) stops there and
+is flagged (``converged``); nothing raises.
+Frequency reported: islanded the GFMs' centre of inertia, sum_i M_i Delta f_i / sum_i M_i =
+sum_i (P_set - P_m) / sum_i (1 / m_p); grid-connected 0 (the PCC's).
+
+Scheme: Heun's method (explicit trapezoidal Runge-Kutta, order 2) on the differential states,
+the network re-solved at each of its two stages; inputs (loads, setpoints, GFL commands) are
+held over the secondary step. The end of one sub-step is the first stage of the next, so a
+secondary step costs 2 substeps + 1 network solves. The fastest modes (the GFM swing near 5 Hz,
+|lambda| ~ 35 /s; the filters 1 / tau_f = 20 /s) give |lambda h| ~ 0.04 at h = 1 ms, deep inside
+the stable region; on a first-order lag Heun's update is a convex combination for h <= tau, so a
+GFL output stays within its limits. Measured on the default feeder (``tests/test_dynamics.py``):
+halving h changes a 2 s load-step trajectory by 1.2e-6 (islanded) / 3.5e-6 (grid-connected),
+each further halving by 4x less (order 2); scipy's DOP853 on the same equations agrees to 4e-6;
+the islanded relative swing of the two GFMs is 4.9 Hz with damping ratio 0.30.
+
+Omitted: electromagnetic transients (inner voltage/current loops, LCL filter, PWM), line and load
+dynamics (loads are constant power), the GFL's PLL and any frequency/voltage dependence of
+loads, and a frequency-dependent network (the phasors use f_0 reactances).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import numba
+import numpy as np
+
+from rhpc_env.config import ConfigError, ScenarioConfig
+from rhpc_env.grid.powerflow import FeederModel, build_feeder, solve
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class DynamicsParams:
+    """Parameters of the primary dynamics, validated on construction (:class:`ConfigError`).
+
+    Attributes:
+        tau_f_s: GFM power-filter time constant tau_f (s), (0, 1]. Default 0.05 s, inside the
+            10-100 ms of the droop literature (the power-measurement low-pass filter of Pogaku,
+            Prodanovic and Green 2007, corner of a few Hz; DESIGN.md 2b); it sets the VSM
+            inertia M = tau_f / m_p (D'Arco and Suul 2014).
+        tau_gfl_s: GFL inner-loop time constant tau_gfl (s), (0, 1]. Default 0.1 s, DESIGN.md
+            2b's default: a grid-feeding unit's power loop tracking its reference (Rocabert et
+            al. 2012, grid-feeding converters) an order slower than the GFM filter.
+        x_c_pu: GFM coupling reactance X_c (pu on the DG's rating |P_DG + j Q_DG|), (0, 1].
+            Default 0.05 pu, the low end of the 0.05-0.15 pu usually assumed for an inverter's
+            output filter plus coupling transformer; DESIGN.md 2b's estimate of the swing mode
+            (near 5 Hz, damping ratio near 0.3, with m_p = 0.5 Hz/MW and tau_f = 0.05 s) is for
+            this value (measured: 4.9 Hz, 0.30).
+        substeps: sub-steps per secondary step, [1, 1000]; 10 gives h = 1 ms at dt = 10 ms.
+        current_limit_pu: optional cap on a GFM's |I| as a multiple of its rated current,
+            (0, 10]; None (default): unlimited.
+    """
+
+    tau_f_s: float = 0.05
+    tau_gfl_s: float = 0.1
+    x_c_pu: float = 0.05
+    substeps: int = 10
+    current_limit_pu: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("tau_f_s", "tau_gfl_s", "x_c_pu"):
+            _check_range(getattr(self, name), f"dynamics.{name}", 1.0)
+        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or not (
+                1 <= self.substeps <= 1000):
+            raise ConfigError(f"dynamics.substeps: allowed range is integers in [1, 1000], "
+                              f"got {self.substeps!r}")
+        if self.current_limit_pu is not None:
+            _check_range(self.current_limit_pu, "dynamics.current_limit_pu", 10.0)
+
+
+def _check_range(value: object, path: str, upper: float) -> None:
+    """``value`` must be a finite number in (0, upper]; else a ConfigError naming ``path``."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value) and 0.0 < value <= upper):
+        raise ConfigError(f"{path}: allowed range is (0, {upper:g}], got {value!r}")
+
+
+@dataclass(frozen=True)
+class DynamicModel:
+    """Constants of the dynamic model for one scenario (shared by every batch member).
+
+    The unknown buses are ``solve_bus`` (all but the PCC grid-connected, all islanded), in the
+    elimination order of ``Y_aug`` = Ybus + diag(1 / (j X_c) at the GFM buses) restricted to
+    them, whose unit lower-triangular factor L is stored by columns (``col_ptr``, ``row_idx``,
+    ``l_val``) beside 1 / D (``d_inv``): Y_aug = L D L^T. ``i_slack`` is the infinite bus's
+    current into the unknown buses, -Y_aug[:, PCC] V_PCC (0 islanded). GFM and GFL arrays are
+    in DG order; positions (``gfm_pos``, ``gfl_pos``) index ``solve_bus``.
+    """
+
+    feeder: FeederModel
+    params: DynamicsParams
+    dt_s: float
+    h_s: float
+    islanded: bool
+    sn_mva: float
+    solve_bus: np.ndarray  # (n_s,) int
+    col_ptr: np.ndarray  # (n_s + 1,) int
+    row_idx: np.ndarray  # (nnz,) int
+    l_val: np.ndarray  # (nnz,) complex
+    d_inv: np.ndarray  # (n_s,) complex
+    i_slack: np.ndarray  # (n_s,) complex
+    slack: int  # the PCC bus grid-connected, -1 islanded
+    y_slack: np.ndarray  # (n_bus,) complex: the PCC's Ybus row (PCC power), zeros islanded
+    gfm_dg: np.ndarray  # (n_gfm,) DG index of each GFM
+    gfm_pos: np.ndarray  # (n_gfm,)
+    gfl_dg: np.ndarray  # (n_gfl,)
+    gfl_pos: np.ndarray  # (n_gfl,)
+    x_c: np.ndarray  # (n_gfm,) X_c in pu on sn_mva
+    i_max: np.ndarray  # (n_gfm,) current cap in pu on sn_mva (inf: none)
+    m_p: np.ndarray  # (n_gfm,) Hz / MW
+    n_q: np.ndarray  # (n_gfm,) pu / MVAr
+    p_lim: np.ndarray  # (n_gfl, 2) MW
+    q_lim: np.ndarray  # (n_gfl, 2) MVAr
+    reference: int  # position of the frame's GFM among the GFMs (islanded), -1 grid-connected
+
+    @property
+    def n_gfm(self) -> int:
+        return len(self.gfm_dg)
+
+    @cached_property
+    def kernel_args(self) -> tuple:
+        """The constants in :func:`_advance`'s order."""
+        prm = self.params
+        return (self.solve_bus, self.col_ptr, self.row_idx, self.l_val, self.d_inv, self.i_slack,
+                self.slack, self.y_slack, self.gfm_dg, self.gfm_pos, self.gfl_dg, self.gfl_pos,
+                1.0 / (1j * self.x_c), self.i_max, self.m_p, self.n_q, self.p_lim, self.q_lim,
+                prm.tau_f_s, prm.tau_gfl_s, self.reference, self.sn_mva, self.feeder.tol_pu,
+                self.feeder.max_iter)
+
+    @cached_property
+    def output_columns(self) -> tuple[slice, ...]:
+        """Column slices of the packed float outputs of :func:`_advance`: vm, va, p_dg, q_dg,
+        p_pcc, q_pcc, p_loss, q_loss, f_coi (one column each) and f_gfm."""
+        n_bus, n_dg = self.feeder.n_bus, self.feeder.n_dg
+        ends = np.cumsum([0, n_bus, n_bus, n_dg, n_dg, 1, 1, 1, 1, 1, self.n_gfm])
+        return tuple(slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:], strict=True))
+
+
+@dataclass
+class DynamicsState:
+    """Dynamic state of B microgrids (leading axis B; GFM and GFL columns in DG order).
+
+    Attributes:
+        p_m_mw, q_m_mvar: (B, n_gfm) the GFMs' filtered measured power P_m, Q_m.
+        delta_rad: (B, n_gfm) internal-voltage angles in the frame (islanded: reference's = 0).
+        p_gfl_mw, q_gfl_mvar: (B, n_gfl) the GFLs' outputs.
+        v_0_pu: (B, n_gfm) Q-V droop no-load voltage V_0, held (set by :func:`initialise`).
+        v: (B, n_bus) complex bus voltages of the last network solution (the next warm start).
+    """
+
+    p_m_mw: np.ndarray
+    q_m_mvar: np.ndarray
+    delta_rad: np.ndarray
+    p_gfl_mw: np.ndarray
+    q_gfl_mvar: np.ndarray
+    v_0_pu: np.ndarray
+    v: np.ndarray
+
+
+@dataclass
+class DynamicsOutput:
+    """The network at the end of a step (fields as in ``PowerFlowResult`` where they coincide).
+
+    Attributes:
+        vm_pu, va_degree: (B, n_bus); islanded angles are in the reference GFM's E frame.
+        p_dg_mw, q_dg_mvar: (B, n_dg) each DG's injection at its bus (GFM: P_e, Q_e).
+        p_pcc_mw, q_pcc_mvar: (B,) import at the PCC (0 islanded).
+        p_loss_mw, q_loss_mvar: (B,) supplied minus load.
+        freq_dev_hz: (B,) islanded the centre-of-inertia deviation, grid-connected 0.
+        freq_gfm_hz: (B, n_gfm) each GFM's deviation m_p (P_set - P_m).
+        e: (B, n_gfm) complex internal voltages E (pu).
+        current_limited: (B, n_gfm) bool, the current cap acted at some stage of the step.
+        converged: (B,) bool, every network solve of the step converged (False rows are frozen
+            at the failing stage and must not be trusted).
+        iterations: the most fixed-point iterations of one solve.
+    """
+
+    vm_pu: np.ndarray
+    va_degree: np.ndarray
+    p_dg_mw: np.ndarray
+    q_dg_mvar: np.ndarray
+    p_pcc_mw: np.ndarray
+    q_pcc_mvar: np.ndarray
+    p_loss_mw: np.ndarray
+    q_loss_mvar: np.ndarray
+    freq_dev_hz: np.ndarray
+    freq_gfm_hz: np.ndarray
+    e: np.ndarray
+    current_limited: np.ndarray
+    converged: np.ndarray
+    iterations: int
+
+
+def build_dynamics(
+    cfg: ScenarioConfig, params: DynamicsParams | None = None, feeder: FeederModel | None = None
+) -> DynamicModel:
+    """The dynamic model of a scenario (``feeder``: its power-flow model, built if not given)."""
+    params = params or DynamicsParams()
+    feeder = feeder or build_feeder(cfg)
+    gfm = np.flatnonzero(feeder.is_gfm)
+    gfl = np.flatnonzero(~feeder.is_gfm)
+    rating = np.array([math.hypot(dg.p_mw, dg.q_mvar) for dg in cfg.dgs])
+    x_c = params.x_c_pu * feeder.sn_mva / rating[gfm]
+    limit = params.current_limit_pu
+    i_max = np.full(len(gfm), np.inf) if limit is None else limit * rating[gfm] / feeder.sn_mva
+    y_aug = feeder.ybus.copy()
+    y_aug[feeder.dg_bus[gfm], feeder.dg_bus[gfm]] += 1.0 / (1j * x_c)
+    n_bus = feeder.n_bus
+    slack = -1 if cfg.islanded else feeder.slack_bus
+    unknown = np.array([b for b in range(n_bus) if b != slack])
+    order = _min_degree_order(y_aug[np.ix_(unknown, unknown)] != 0)
+    solve_bus = unknown[order]
+    col_ptr, row_idx, l_val, d_inv = _ldl_columns(y_aug[np.ix_(solve_bus, solve_bus)])
+    i_slack = np.zeros(len(solve_bus), dtype=complex)
+    y_slack = np.zeros(n_bus, dtype=complex)
+    if slack >= 0:
+        i_slack = -y_aug[solve_bus, slack] * feeder.v_slack
+        y_slack = feeder.ybus[slack].copy()
+    pos = {int(b): k for k, b in enumerate(solve_bus)}
+    lim = np.array([[*dg.p_limits, *dg.q_limits] for dg in cfg.dgs])[gfl]
+    h_s = cfg.dt_s / params.substeps
+    for name in ("tau_f_s", "tau_gfl_s"):
+        if h_s > 0.1 * getattr(params, name):
+            raise ConfigError(f"dynamics.substeps: h = dt / substeps = {h_s:g} s must be <= "
+                              f"0.1 {name} = {0.1 * getattr(params, name):g} s; raise substeps")
+    return DynamicModel(
+        feeder=feeder, params=params, dt_s=cfg.dt_s, h_s=h_s, islanded=cfg.islanded,
+        sn_mva=feeder.sn_mva, solve_bus=solve_bus, col_ptr=col_ptr, row_idx=row_idx,
+        l_val=l_val, d_inv=d_inv, i_slack=i_slack, slack=slack, y_slack=y_slack, gfm_dg=gfm,
+        gfm_pos=np.array([pos[int(b)] for b in feeder.dg_bus[gfm]]), gfl_dg=gfl,
+        gfl_pos=np.array([pos[int(b)] for b in feeder.dg_bus[gfl]]), x_c=x_c, i_max=i_max,
+        m_p=np.array([cfg.dgs[i].droop_p_hz_per_mw for i in gfm]),
+        n_q=np.array([cfg.dgs[i].droop_q_pu_per_mvar for i in gfm]),
+        p_lim=np.ascontiguousarray(lim[:, :2]), q_lim=np.ascontiguousarray(lim[:, 2:]),
+        reference=int(np.flatnonzero(gfm == cfg.reference_index)[0]) if cfg.islanded else -1,
+    )
+
+
+def _min_degree_order(pattern: np.ndarray) -> np.ndarray:
+    """Greedy minimum-degree elimination order of a symmetric sparsity ``pattern`` (leaves
+    first on a tree, so its factor has no fill-in)."""
+    adj = [set(np.flatnonzero(row)) - {i} for i, row in enumerate(pattern)]
+    left, order = set(range(len(adj))), []
+    while left:
+        k = min(left, key=lambda i: (len(adj[i]), i))
+        for i in adj[k]:
+            adj[i] |= adj[k] - {i}
+            adj[i].discard(k)
+        left.remove(k)
+        order.append(k)
+    return np.array(order)
+
+
+def _ldl_columns(y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Y = L D L^T of a complex symmetric ``y`` without pivoting (stable here: j Y has a
+    positive definite real part), L's strictly lower part by columns (col_ptr, row_idx, l_val)
+    and 1 / D. Exact zeros of L (no fill) are dropped."""
+    a = y.astype(complex)
+    n = len(a)
+    col_ptr, rows, vals, d = [0], [], [], np.empty(n, dtype=complex)
+    for k in range(n):
+        d[k] = a[k, k]
+        col = a[k + 1:, k] / d[k]
+        a[k + 1:, k + 1:] -= np.outer(col, a[k, k + 1:])
+        nz = np.flatnonzero(col)
+        rows.extend(k + 1 + nz)
+        vals.extend(col[nz])
+        col_ptr.append(len(rows))
+    return (np.array(col_ptr), np.array(rows, dtype=np.int64), np.array(vals, dtype=complex),
+            1.0 / d)
+
+
+def initialise(
+    model: DynamicModel, p_load_mw: np.ndarray, q_load_mvar: np.ndarray, p_set_mw: np.ndarray,
+    q_set_mvar: np.ndarray,
+) -> tuple[DynamicsState, DynamicsOutput]:
+    """The equilibrium at loads (B, n_bus) and setpoints (B, n_dg) (all derivatives zero).
+
+    The quasi-static power flow (``powerflow.solve``) at the setpoints (GFL commands clipped)
+    gives V and each GFM's S_e; then E = V + j X_c conj(S_e / V), delta = arg E (islanded,
+    every phasor rotated so that delta_ref = 0), P_m = P_e, Q_m = Q_e and V_0 = |E| - n_q
+    (Q_set - Q_m). The GFMs' frequencies agree because the quasi-static flow shares P by droop.
+    """
+    gfm, gfl = model.gfm_dg, model.gfl_dg
+    p_cmd, q_cmd = _clip_commands(model, p_set_mw, q_set_mvar)
+    flow = solve(model.feeder, p_load_mw, q_load_mvar, p_cmd, q_cmd)
+    v = flow.v_complex
+    v_gfm = v[:, model.feeder.dg_bus[gfm]]
+    s_e = (flow.p_dg_mw[:, gfm] + 1j * flow.q_dg_mvar[:, gfm]) / model.sn_mva
+    e = v_gfm + 1j * model.x_c * np.conj(s_e / v_gfm)
+    if model.islanded:
+        turn = np.exp(-1j * np.angle(e[:, model.reference]))[:, None]
+        v, e = v * turn, e * turn
+    delta = np.angle(e)
+    if model.islanded:
+        delta[:, model.reference] = 0.0
+    q_m = flow.q_dg_mvar[:, gfm]
+    state = DynamicsState(
+        p_m_mw=flow.p_dg_mw[:, gfm], q_m_mvar=q_m, delta_rad=delta,
+        p_gfl_mw=p_cmd[:, gfl], q_gfl_mvar=q_cmd[:, gfl],
+        v_0_pu=np.abs(e) - model.n_q * (q_set_mvar[:, gfm] - q_m), v=v)
+    state, out = _run(model, state, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, 0)
+    out.converged &= flow.converged
+    return state, out
+
+
+def step(
+    model: DynamicModel, state: DynamicsState, p_load_mw: np.ndarray, q_load_mvar: np.ndarray,
+    p_set_mw: np.ndarray, q_set_mvar: np.ndarray,
+) -> tuple[DynamicsState, DynamicsOutput]:
+    """One secondary step (``substeps`` Heun sub-steps) at loads (B, n_bus) and setpoints
+    (B, n_dg; GFM: P_set, Q_set, GFL: the commands, clipped here), all held over the step."""
+    return _run(model, state, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar,
+                model.params.substeps)
+
+
+def solve_network(
+    model: DynamicModel, state: DynamicsState, p_load_mw: np.ndarray, q_load_mvar: np.ndarray,
+    p_set_mw: np.ndarray, q_set_mvar: np.ndarray,
+) -> DynamicsOutput:
+    """The network alone at ``state`` (no time advance), warm-started from ``state.v``."""
+    return _run(model, state, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, 0)[1]
+
+
+def _clip_commands(
+    model: DynamicModel, p_set: np.ndarray, q_set: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Setpoints with the GFL columns clipped to their limits."""
+    p, q = p_set.astype(float), q_set.astype(float)
+    gfl = model.gfl_dg
+    p[:, gfl] = np.clip(p[:, gfl], model.p_lim[:, 0], model.p_lim[:, 1])
+    q[:, gfl] = np.clip(q[:, gfl], model.q_lim[:, 0], model.q_lim[:, 1])
+    return p, q
+
+
+def _run(
+    model: DynamicModel, state: DynamicsState, p_load: np.ndarray, q_load: np.ndarray,
+    p_set: np.ndarray, q_set: np.ndarray, n_sub: int,
+) -> tuple[DynamicsState, DynamicsOutput]:
+    """``n_sub`` Heun sub-steps in one compiled call, and the network at the end state."""
+    real = [np.ascontiguousarray(a, dtype=float) for a in (
+        state.p_m_mw, state.q_m_mvar, state.delta_rad, state.p_gfl_mw, state.q_gfl_mvar,
+        state.v_0_pu)]
+    v = np.ascontiguousarray(state.v, dtype=complex)
+    inputs = [np.ascontiguousarray(a, dtype=float) for a in (p_load, q_load, p_set, q_set)]
+    p_m, q_m, delta, p_gfl, q_gfl, v, e, out, flags, its = _advance(
+        *real, v, *inputs, n_sub, model.h_s, *model.kernel_args)
+    vm, va, p_dg, q_dg, p_pcc, q_pcc, p_loss, q_loss, f_coi, f_gfm = (
+        out[:, c] for c in model.output_columns)
+    n_gfm = model.n_gfm
+    result = DynamicsOutput(vm, va, p_dg, q_dg, p_pcc[:, 0], q_pcc[:, 0], p_loss[:, 0],
+                            q_loss[:, 0], f_coi[:, 0], f_gfm, e, flags[:, :n_gfm],
+                            flags[:, n_gfm], int(its))
+    return DynamicsState(p_m, q_m, delta, p_gfl, q_gfl, real[5], v), result
+
+
+@numba.njit(cache=True, inline="always")
+def _solve_ldl(x, col_ptr, row_idx, l_val, d_inv):  # pragma: no cover (compiled)
+    """x <- Y_aug^-1 x in place: forward substitution with L, 1 / D, backward with L^T."""
+    n = x.shape[0]
+    for k in range(n):
+        xk = x[k]
+        for p in range(col_ptr[k], col_ptr[k + 1]):
+            x[row_idx[p]] -= l_val[p] * xk
+    for k in range(n):
+        x[k] *= d_inv[k]
+    for k in range(n - 1, -1, -1):
+        s = x[k]
+        for p in range(col_ptr[k], col_ptr[k + 1]):
+            s -= l_val[p] * x[row_idx[p]]
+        x[k] = s
+
+
+@numba.njit(cache=True, inline="always")
+def _network(cs, i_fix, v, e, y_c, i_max, gfm_pos, col_ptr, row_idx, l_val, d_inv, tol,
+             max_iter, new):  # pragma: no cover (compiled)
+    """The Z-bus fixed point V = Z (i_fix + conj(S / V) + limiter corrections), in place on
+    ``v`` (n_s,) from its warm start; ``cs`` = conj(S) of the constant-power injections (pu),
+    ``i_fix`` the Norton currents y_c E plus the infinite bus's. A GFM whose |I| exceeds its cap
+    gets the correction I (cap / |I| - 1), so it injects the capped current. Returns the
+    iterations used, -1 if not converged (iteration cap or NaN)."""
+    n = v.shape[0]
+    for it in range(max_iter):
+        for k in range(n):
+            vr, vi = v[k].real, v[k].imag
+            new[k] = i_fix[k] + cs[k] * v[k] * (1.0 / (vr * vr + vi * vi))
+        for g in range(gfm_pos.shape[0]):
+            i_g = y_c[g] * (e[g] - v[gfm_pos[g]])
+            mag = abs(i_g)
+            if mag > i_max[g]:
+                new[gfm_pos[g]] += i_g * (i_max[g] / mag - 1.0)
+        _solve_ldl(new, col_ptr, row_idx, l_val, d_inv)
+        step_sq = 0.0
+        for k in range(n):
+            d = new[k] - v[k]
+            sq = d.real * d.real + d.imag * d.imag
+            if not sq <= step_sq:  # a NaN is kept
+                step_sq = sq
+            v[k] = new[k]
+        if step_sq < tol * tol:
+            return it + 1
+    return -1
+
+
+@numba.njit(cache=True, inline="always")
+def _stage(x, row, cs_load, v, factors, devices, scalars, work, deriv,
+           limited):  # pragma: no cover (compiled)
+    """One stage of a row: E from the state ``x`` = (P_m, Q_m, delta, P, Q), the network
+    (``v`` in place), each GFM's S_e (pu) and the derivatives [dP_m, dQ_m, d delta, dP, dQ]
+    into the rows of ``deriv``; ``limited`` is set where a current cap acts. Returns the
+    iterations (-1: not converged). Arguments are grouped in tuples (inlined: no call cost)."""
+    pm, qm, dl, pl, ql = x
+    v0, pset, qset, pc, qc = row
+    col_ptr, row_idx, l_val, d_inv, i_slack = factors
+    gfm_pos, gfl_pos, y_c, i_max, m_p, n_q = devices
+    tau_f, tau_gfl, ref, sn, tol, max_iter = scalars
+    e, s_e, cs, i_fix, new = work
+    n_gfm = pm.shape[0]
+    for k in range(v.shape[0]):
+        cs[k] = cs_load[k]
+        i_fix[k] = i_slack[k]
+    for g in range(pl.shape[0]):
+        cs[gfl_pos[g]] += complex(pl[g], -ql[g]) / sn
+    for g in range(n_gfm):
+        e[g] = (v0[g] + n_q[g] * (qset[g] - qm[g])) * complex(math.cos(dl[g]), math.sin(dl[g]))
+        i_fix[gfm_pos[g]] += y_c[g] * e[g]
+    its = _network(cs, i_fix, v, e, y_c, i_max, gfm_pos, col_ptr, row_idx, l_val, d_inv, tol,
+                   max_iter, new)
+    frame = m_p[ref] * (pset[ref] - pm[ref]) if ref >= 0 else 0.0
+    for g in range(n_gfm):
+        vg = v[gfm_pos[g]]
+        i_g = y_c[g] * (e[g] - vg)
+        mag = abs(i_g)
+        if mag > i_max[g]:
+            i_g *= i_max[g] / mag
+            limited[g] = True
+        s_e[g] = vg * np.conj(i_g)
+        deriv[0, g] = (s_e[g].real * sn - pm[g]) / tau_f
+        deriv[1, g] = (s_e[g].imag * sn - qm[g]) / tau_f
+        deriv[2, g] = TWO_PI * (m_p[g] * (pset[g] - pm[g]) - frame)
+    for g in range(pl.shape[0]):
+        deriv[3, g] = (pc[g] - pl[g]) / tau_gfl
+        deriv[4, g] = (qc[g] - ql[g]) / tau_gfl
+    return its
+
+
+@numba.njit(cache=True)
+def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, v, p_load, q_load, p_set, q_set, n_sub, h,
+             solve_bus, col_ptr, row_idx, l_val, d_inv, i_slack, slack, y_slack, gfm_dg, gfm_pos,
+             gfl_dg, gfl_pos, y_c, i_max, m_p, n_q, p_lim, q_lim, tau_f, tau_gfl, ref, sn, tol,
+             max_iter):  # pragma: no cover (compiled)
+    """``n_sub`` Heun sub-steps of every row, then the outputs at the end state (module
+    docstring). Returns the new state arrays (P_m, Q_m, delta, P, Q, V), E, the packed float
+    outputs [vm | va | p_dg | q_dg | p_pcc, q_pcc, p_loss, q_loss, f_coi | f_gfm], the flags
+    [current_limited | converged] and the most iterations of one solve."""
+    batch, n_bus = p_load.shape
+    n_dg, n_gfm, n_gfl, n = p_set.shape[1], gfm_dg.shape[0], gfl_dg.shape[0], solve_bus.shape[0]
+    pm, qm, dl = p_m.copy(), q_m.copy(), delta.copy()
+    pl, ql, v_out = p_gfl.copy(), q_gfl.copy(), v.copy()
+    out = np.zeros((batch, 2 * n_bus + 2 * n_dg + 5 + n_gfm))
+    e_out = np.empty((batch, n_gfm), dtype=np.complex128)
+    flags = np.zeros((batch, n_gfm + 1), dtype=np.bool_)
+    cs_load, vs = np.empty(n, dtype=np.complex128), np.empty(n, dtype=np.complex128)
+    v_prev = np.empty(n, dtype=np.complex128)
+    cs, i_fix = np.empty(n, dtype=np.complex128), np.empty(n, dtype=np.complex128)
+    new = np.empty(n, dtype=np.complex128)
+    e, s_e = np.empty(n_gfm, dtype=np.complex128), np.empty(n_gfm, dtype=np.complex128)
+    width = max(n_gfm, n_gfl)
+    k1, k2, x0 = np.zeros((5, width)), np.zeros((5, width)), np.zeros((5, width))
+    pc, qc = np.empty(n_gfl), np.empty(n_gfl)
+    pset, qset = np.empty(n_gfm), np.empty(n_gfm)
+    factors = (col_ptr, row_idx, l_val, d_inv, i_slack)
+    devices = (gfm_pos, gfl_pos, y_c, i_max, m_p, n_q)
+    scalars = (tau_f, tau_gfl, ref, sn, tol, max_iter)
+    work = (e, s_e, cs, i_fix, new)
+    most = 0
+    for b in range(batch):
+        for j in range(n):
+            bus = solve_bus[j]
+            cs_load[j] = complex(-p_load[b, bus], q_load[b, bus]) / sn
+            vs[j] = v[b, bus]
+        for g in range(n_gfl):
+            pc[g] = min(max(p_set[b, gfl_dg[g]], p_lim[g, 0]), p_lim[g, 1])
+            qc[g] = min(max(q_set[b, gfl_dg[g]], q_lim[g, 0]), q_lim[g, 1])
+        for g in range(n_gfm):
+            pset[g], qset[g] = p_set[b, gfm_dg[g]], q_set[b, gfm_dg[g]]
+        x = (pm[b], qm[b], dl[b], pl[b], ql[b])
+        limited = flags[b, :n_gfm]
+        its = 0
+        for s in range(2 * n_sub + 1):  # stages: x_0, then per sub-step predictor, corrector
+            if s % 2 == 1:  # predictor: x0 = x, x = x0 + h k1, V from V(t) + (V(t) - V(t - h))
+                for r in range(5):
+                    for g in range(x[r].shape[0]):
+                        x0[r, g] = x[r][g]
+                        x[r][g] += h * k1[r, g]
+                for j in range(n):
+                    v_new = 2.0 * vs[j] - (vs[j] if s == 1 else v_prev[j])
+                    v_prev[j] = vs[j]
+                    vs[j] = v_new
+            elif s > 0:  # corrector: x = x0 + h / 2 (k1 + k2), also the next first stage
+                for r in range(5):
+                    for g in range(x[r].shape[0]):
+                        x[r][g] = x0[r, g] + 0.5 * h * (k1[r, g] + k2[r, g])
+            deriv = k2 if s % 2 == 1 else k1
+            its = _stage(x, (v_0[b], pset, qset, pc, qc), cs_load, vs, factors, devices, scalars,
+                         work, deriv, limited)
+            most = max(most, its)
+            if its < 0:
+                break
+        flags[b, n_gfm] = its >= 0
+        for j in range(n):
+            v_out[b, solve_bus[j]] = vs[j]
+        for g in range(n_gfm):
+            e_out[b, g] = e[g]
+        _row_outputs(out[b], v_out[b], slack, y_slack, p_load[b], q_load[b], gfm_dg, gfl_dg, s_e,
+                     pl[b], ql[b], m_p, pset, pm[b], ref, sn)
+    return pm, qm, dl, pl, ql, v_out, e_out, out, flags, most
+
+
+@numba.njit(cache=True, inline="always")
+def _row_outputs(out, v, slack, y_slack, p_load, q_load, gfm_dg, gfl_dg, s_e, pl, ql, m_p, pset,
+                 pm, ref, sn):  # pragma: no cover (compiled)
+    """One row's packed outputs (layout in :func:`_advance`) from its solved network."""
+    n_bus, n_gfm = v.shape[0], gfm_dg.shape[0]
+    n_dg = n_gfm + gfl_dg.shape[0]
+    base = 2 * n_bus + 2 * n_dg
+    for j in range(n_bus):
+        out[j] = abs(v[j])
+        out[n_bus + j] = math.degrees(math.atan2(v[j].imag, v[j].real))
+    if slack >= 0:
+        i_s = 0j
+        for j in range(n_bus):
+            i_s += y_slack[j] * v[j]
+        s_s = v[slack] * np.conj(i_s) * sn
+        out[base] = s_s.real + p_load[slack]
+        out[base + 1] = s_s.imag + q_load[slack]
+    for g in range(n_gfm):
+        out[2 * n_bus + gfm_dg[g]] = s_e[g].real * sn
+        out[2 * n_bus + n_dg + gfm_dg[g]] = s_e[g].imag * sn
+    for g in range(gfl_dg.shape[0]):
+        out[2 * n_bus + gfl_dg[g]] = pl[g]
+        out[2 * n_bus + n_dg + gfl_dg[g]] = ql[g]
+    loss_p, loss_q = out[base], out[base + 1]
+    for i in range(n_dg):
+        loss_p += out[2 * n_bus + i]
+        loss_q += out[2 * n_bus + n_dg + i]
+    for j in range(n_bus):
+        loss_p -= p_load[j]
+        loss_q -= q_load[j]
+    out[base + 2], out[base + 3] = loss_p, loss_q
+    inv_mp_sum = 0.0
+    for g in range(n_gfm):
+        inv_mp_sum += 1.0 / m_p[g]
+    for g in range(n_gfm):
+        out[base + 5 + g] = m_p[g] * (pset[g] - pm[g])
+        if ref >= 0:
+            out[base + 4] += (pset[g] - pm[g]) / inv_mp_sum
