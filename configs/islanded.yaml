@@ -32,3 +32,12 @@ load:
 powerflow:
   tol_pu: 1.0e-9
   max_iter: 60
+# physics: not named here, so the default (quasi_static: one power flow per step). Set
+# `physics: dynamic` for the RMS model of DESIGN.md 2b (GFM droop/VSM with power filter, GFL lag),
+# whose parameters follow; under it control.gfl_lag_s must be 0 (the GFL lag is tau_gfl_s).
+dynamics:
+  tau_f_s: 0.05
+  tau_gfl_s: 0.1
+  x_c_pu: 0.05
+  substeps: 10
+  current_limit_pu: null

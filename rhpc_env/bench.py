@@ -27,7 +27,10 @@ baseline is our step plus runpp: conservative by ~1 %), and the vector env at B 
 (``gymnasium.make_vec``, the attacker's view); each the best of ``REPEATS`` blocks of steps.
 Prints a breakdown of the single step (power flow, protocol, cyber layer, API wrappers;
 cProfile shares) and, with ``--json``, ``steps_per_s_single``,
-``speedup_vs_pandapower_step``, ``env_steps_per_s_vec256``.
+``speedup_vs_pandapower_step``, ``env_steps_per_s_vec256``. ``--physics dynamic`` runs the
+scenario's RMS model instead of the power flow (``physics: dynamic``; the breakdown's "power
+flow" is then the dynamics step, and the pandapower baseline, a power-flow one, is skipped:
+null). ``core --physics`` likewise.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import argparse
 import dataclasses
 import json
 import time
+import typing
 import warnings
 from collections.abc import Callable
 
@@ -43,7 +47,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from rhpc_env import sim
-from rhpc_env.config import ScenarioConfig, load_config
+from rhpc_env.config import Physics, ScenarioConfig, load_config
 from rhpc_env.grid.network import make_net
 from rhpc_env.grid.powerflow import PowerFlowResult, build_feeder, solve
 from rhpc_env.grid.reference import (
@@ -211,6 +215,7 @@ def _print_powerflow(summary: dict, n_points: int) -> None:
           f"speedup_b256 = {summary['speedup_b256']:.0f} (target >= 1000)")
 
 
+PHYSICS = typing.get_args(Physics)
 CORE_BATCHES = {2: 400, 512: 40}  # batch size: timed steps
 
 
@@ -230,12 +235,12 @@ def _time_core(params: sim.SimParams, batch: int, steps: int, warmup: int = 10) 
     return float(np.median(seconds))
 
 
-def bench_core(repeats: int = 3) -> dict:
+def bench_core(repeats: int = 3, physics: str = "quasi_static") -> dict:
     """Core-step microseconds at every batch of ``CORE_BATCHES``, hold and LSTM (best of the
     ``repeats`` medians: the machine may be shared)."""
     cfg = load_config("islanded")
-    cfg = dataclasses.replace(
-        cfg, fdi=dataclasses.replace(cfg.fdi, attack="exponential", start_s=0.0))
+    cfg = cfg.replace(physics=physics,
+                      fdi=dataclasses.replace(cfg.fdi, attack="exponential", start_s=0.0))
     out = {}
     for pred in ("hold", "lstm"):
         params = sim.make_params(cfg, predictor=pred)
@@ -259,7 +264,7 @@ def _print_core(rows: dict) -> None:
 
 
 ENV_SECTIONS = {
-    "power flow": ("rhpc_env/grid/powerflow.py", "solve"),
+    "power flow": [("rhpc_env/grid/powerflow.py", "solve"), ("rhpc_env/grid/dynamics.py", "step")],
     "protocol": [("rhpc_env/control/attention.py", "update"),
                  ("rhpc_env/control/attention.py", "attention_weights"),
                  ("rhpc_env/control/protocols.py", "step"),
@@ -302,8 +307,8 @@ def _breakdown(env, steps: int, rng: np.random.Generator) -> dict[str, float]:
         return sum(v[3] for (f, _, fn), v in stats.items() if f.endswith(file) and fn == name)
     env_step = cum("rhpc_env/envs/parallel.py", "step")
     sim_step = cum("rhpc_env/sim.py", "step")
-    parts = {"power flow": cum(*ENV_SECTIONS["power flow"]),
-             "protocol": sum(cum(f, n) for f, n in ENV_SECTIONS["protocol"])}
+    parts = {name: sum(cum(f, n) for f, n in ENV_SECTIONS[name])
+             for name in ("power flow", "protocol")}
     parts["cyber layer"] = max(sim_step - parts["power flow"] - parts["protocol"], 0.0)
     parts["API wrappers"] = max(env_step - sim_step, 0.0)
     total = sum(parts.values())
@@ -330,29 +335,32 @@ def _runpp_solver(cfg: ScenarioConfig) -> Callable:
 
 
 def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
-              seed: int = 0) -> dict:
+              seed: int = 0, physics: str = "quasi_static") -> dict:
     """Single-env steps/s (PettingZoo parallel API, both agents, twin, LSTM, detectors), the
-    same step with ``pp.runpp`` per power flow, and env-steps/s of the vector env at B = 256."""
+    same step with ``pp.runpp`` per power flow (quasi-static only), and env-steps/s of the
+    vector env at B = 256."""
     import gymnasium
 
     import rhpc_env
     from rhpc_env import sim
 
     rng = np.random.default_rng(seed)
-    env = rhpc_env.parallel_env("islanded")
+    scenario = load_config("islanded").replace(physics=physics)
+    env = rhpc_env.parallel_env(scenario)
     _parallel_rollout(env, 200, rng)  # warm-up: compiled kernels, caches
     single_s = min(_parallel_rollout(env, steps // REPEATS, rng) for _ in range(REPEATS))
     shares = _breakdown(env, min(steps, 1000), rng)
-    cfg = env.unwrapped.core.cfg if hasattr(env, "unwrapped") else env.core.cfg
-    original = sim.solve
-    sim.solve = _runpp_solver(cfg)
-    try:
-        baseline_s = min(_parallel_rollout(env, baseline_steps // REPEATS, rng)
-                         for _ in range(REPEATS))
-    finally:
-        sim.solve = original
+    baseline_s = None
+    if physics == "quasi_static":
+        original = sim.solve
+        sim.solve = _runpp_solver(env.core.cfg)
+        try:
+            baseline_s = min(_parallel_rollout(env, baseline_steps // REPEATS, rng)
+                             for _ in range(REPEATS))
+        finally:
+            sim.solve = original
     vec = gymnasium.make_vec("RHPC-Islanded-v0", num_envs=256,
-                             vectorization_mode="vector_entry_point")
+                             vectorization_mode="vector_entry_point", config=scenario)
     vec.reset(seed=seed)
     acts = rng.uniform(-1, 1, (8,) + vec.action_space.shape).astype(np.float32)
     for k in range(10):
@@ -365,22 +373,24 @@ def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
         vec_s = min(vec_s, (time.perf_counter() - start) / (vec_steps // REPEATS))
     vec.close()
     return {
+        "physics": physics,
         "steps_per_s_single": 1.0 / single_s,
-        "speedup_vs_pandapower_step": baseline_s / single_s,
+        "speedup_vs_pandapower_step": None if baseline_s is None else baseline_s / single_s,
         "env_steps_per_s_vec256": 256 / vec_s,
         "single_step_us": single_s * 1e6,
-        "pandapower_step_us": baseline_s * 1e6,
+        "pandapower_step_us": None if baseline_s is None else baseline_s * 1e6,
         "breakdown": shares,
     }
 
 
 def _print_env(r: dict) -> None:
-    print("Islanded env, PettingZoo parallel API, both agents acting, attack-free twin, LSTM, "
-          "detectors; one BLAS thread")
+    print(f"Islanded env, physics: {r['physics']}, PettingZoo parallel API, both agents acting, "
+          "attack-free twin, LSTM, detectors; one BLAS thread")
     print(f"  single env step          {r['single_step_us']:9.1f} us  "
           f"({r['steps_per_s_single']:,.0f} steps/s; target >= 5,000)")
-    print(f"  same step with pp.runpp  {r['pandapower_step_us']:9.1f} us  "
-          f"(speedup {r['speedup_vs_pandapower_step']:,.0f}x; target >= 100)")
+    if r["pandapower_step_us"] is not None:
+        print(f"  same step with pp.runpp  {r['pandapower_step_us']:9.1f} us  "
+              f"(speedup {r['speedup_vs_pandapower_step']:,.0f}x; target >= 100)")
     print(f"  vector env, B = 256      {r['env_steps_per_s_vec256']:,.0f} env-steps/s "
           "(target >= 50,000)")
     print("  breakdown of a single step: " + ", ".join(
@@ -398,10 +408,12 @@ def main(argv: list[str] | None = None) -> None:
     core = sub.add_parser("core", help="microseconds per simulator core step (B = 2, 512)")
     core.add_argument("--repeats", type=int, default=3, help="best of this many medians")
     core.add_argument("--json", action="store_true", help="print one JSON object")
+    core.add_argument("--physics", choices=PHYSICS, default="quasi_static")
     env = sub.add_parser("env", help="the full env step against a pandapower-per-step step")
     env.add_argument("--steps", type=int, default=3000, help="timed single-env steps")
     env.add_argument("--seed", type=int, default=0)
     env.add_argument("--json", action="store_true", help="print one JSON object")
+    env.add_argument("--physics", choices=PHYSICS, default="quasi_static")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message=".*numba.*")
     threadpool_limits(1)  # one core, as the targets are stated; no BLAS thread contention
@@ -412,13 +424,13 @@ def main(argv: list[str] | None = None) -> None:
         else:
             _print_powerflow(summary, args.points)
     elif args.which == "core":
-        rows = bench_core(args.repeats)
+        rows = bench_core(args.repeats, args.physics)
         if args.json:
             print(json.dumps(rows))
         else:
             _print_core(rows)
     else:
-        result = bench_env(args.steps, seed=args.seed)
+        result = bench_env(args.steps, seed=args.seed, physics=args.physics)
         if args.json:
             print(json.dumps(result))
         else:

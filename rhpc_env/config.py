@@ -27,6 +27,8 @@ from rhpc_env.errors import ConfigError
 
 N_BUS_CASE33BW = 33
 
+Physics = Literal["quasi_static", "dynamic"]
+
 MAX_EPISODE_STEPS = 1_000_000
 """Longest episode (2.8 h at 10 ms): an episode's random draws (delays, losses, the load path)
 are sampled at reset, about 0.5 kB a step per microgrid (1 kB with the attacker's twin)."""
@@ -230,8 +232,75 @@ class CommConfig:
 
 
 @dataclass(frozen=True)
+class DynamicsParams:
+    """Parameters of the primary dynamics (``physics: dynamic``, :mod:`rhpc_env.grid.dynamics`),
+    validated on construction (:class:`ConfigError` naming ``dynamics.<field>``).
+
+    Defined here, not in the dynamics module, so that the config can hold it without importing
+    the grid modules (which import the config); ``rhpc_env.grid.dynamics`` re-exports it.
+
+    Attributes:
+        tau_f_s: GFM power-filter time constant tau_f (s), (0, 1]. Default 0.05 s, inside the
+            10-100 ms of the droop literature (the power-measurement low-pass filter of Pogaku,
+            Prodanovic and Green 2007, corner of a few Hz; DESIGN.md 2b); it sets the VSM
+            inertia M = tau_f / m_p (D'Arco and Suul 2014).
+        tau_gfl_s: GFL inner-loop time constant tau_gfl (s), (0, 1]. Default 0.1 s, DESIGN.md
+            2b's default: a grid-feeding unit's power loop tracking its reference (Rocabert et
+            al. 2012, grid-feeding converters) an order slower than the GFM filter. Under
+            ``physics: dynamic`` this is the GFL lag (``control.gfl_lag_s`` must then be 0).
+        x_c_pu: GFM coupling reactance X_c (pu on the DG's rating |P_DG + j Q_DG|), (0, 1].
+            Default 0.05 pu, the low end of the 0.05-0.15 pu usually assumed for an inverter's
+            output filter plus coupling transformer; DESIGN.md 2b's estimate of the swing mode
+            (near 5 Hz, damping ratio near 0.3, with m_p = 0.5 Hz/MW and tau_f = 0.05 s) is for
+            this value (measured: 4.9 Hz, 0.30).
+        substeps: sub-steps per secondary step, [1, 1000]; 10 gives h = 1 ms at dt = 10 ms.
+            h = dt / substeps must be <= 0.1 tau_f and <= 0.1 tau_gfl (:meth:`check_step`).
+        current_limit_pu: optional cap on a GFM's |I| as a multiple of its rated current,
+            (0, 10]; None (default): unlimited.
+    """
+
+    tau_f_s: float = 0.05
+    tau_gfl_s: float = 0.1
+    x_c_pu: float = 0.05
+    substeps: int = 10
+    current_limit_pu: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("tau_f_s", "tau_gfl_s", "x_c_pu"):
+            _check_range(getattr(self, name), f"dynamics.{name}", 1.0)
+        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or not (
+                1 <= self.substeps <= 1000):
+            raise ConfigError(f"dynamics.substeps: allowed range is integers in [1, 1000], "
+                              f"got {self.substeps!r}")
+        if self.current_limit_pu is not None:
+            _check_range(self.current_limit_pu, "dynamics.current_limit_pu", 10.0)
+
+    def check_step(self, dt_s: float) -> None:
+        """The sub-step h = dt / substeps must be <= 0.1 tau_f and <= 0.1 tau_gfl (else a
+        ConfigError naming ``dynamics.substeps``)."""
+        h_s = dt_s / self.substeps
+        for name in ("tau_f_s", "tau_gfl_s"):
+            if h_s > 0.1 * getattr(self, name):
+                raise ConfigError(f"dynamics.substeps: h = dt / substeps = {h_s:g} s must be <= "
+                                  f"0.1 {name} = {0.1 * getattr(self, name):g} s; raise substeps")
+
+
+def _check_range(value: object, path: str, upper: float) -> None:
+    """``value`` must be a finite number in (0, upper]; else a ConfigError naming ``path``."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (ok and math.isfinite(value) and 0.0 < value <= upper):
+        raise ConfigError(f"{path}: allowed range is (0, {upper:g}], got {value!r}")
+
+
+@dataclass(frozen=True)
 class ScenarioConfig:
-    """A whole scenario: operating mode, time base, network, DGs, dispatch, load and solver."""
+    """A whole scenario: operating mode, time base, network, DGs, dispatch, load and solver.
+
+    ``physics``: ``quasi_static`` (one power flow per step, GFMs sharing the mismatch by droop;
+    DESIGN.md 2) or ``dynamic`` (the RMS model of DESIGN.md 2b with the ``dynamics`` section,
+    integrated inside each step). Under ``dynamic`` the GFL lag is ``dynamics.tau_gfl_s`` and
+    ``control.gfl_lag_s`` (the quasi-static model's optional lag) must be 0.
+    """
 
     mode: Literal["islanded", "grid_connected"]
     dgs: tuple[DGConfig, ...]
@@ -239,6 +308,8 @@ class ScenarioConfig:
     episode_steps: int = 600
     reference_gfm: str | None = None
     min_base: float = 0.01
+    physics: Physics = "quasi_static"  # the default physics: flipping it is this one line
+    dynamics: DynamicsParams = field(default_factory=DynamicsParams)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     tertiary: TertiaryConfig = field(default_factory=TertiaryConfig)
     load: LoadConfig = field(default_factory=LoadConfig)
@@ -428,6 +499,7 @@ def validate(cfg: ScenarioConfig) -> None:
     _check(1 <= pf.max_iter <= 10_000, "powerflow.max_iter",
            f"allowed range is [1, 10000], got {pf.max_iter}")
     _validate_control(cfg)
+    _validate_physics(cfg)
     _validate_cyber(cfg)
     build_graph(cfg)  # Assumption 2: a ConfigError naming the unreachable DG
 
@@ -451,6 +523,19 @@ def _validate_control(cfg: ScenarioConfig) -> None:
            f"allowed range is (0, 1], got {att.gamma}")
     for i, s in enumerate(att.sigma):
         _check_nonnegative(s, f"control.attention.sigma[{i}]")
+
+
+def _validate_physics(cfg: ScenarioConfig) -> None:
+    """The dynamics section's ranges are checked when it is built (:class:`DynamicsParams`);
+    under ``physics: dynamic`` also its sub-step and the one GFL lag."""
+    _check(cfg.physics in typing.get_args(Physics), "physics",
+           f"got {cfg.physics!r}, allowed values are {list(typing.get_args(Physics))}")
+    if cfg.physics != "dynamic":
+        return
+    cfg.dynamics.check_step(cfg.dt_s)
+    _check(cfg.control.gfl_lag_s == 0, "control.gfl_lag_s",
+           f"must be 0 under physics: dynamic, whose GFL lag is dynamics.tau_gfl_s "
+           f"({cfg.dynamics.tau_gfl_s} s); got {cfg.control.gfl_lag_s}")
 
 
 def _validate_cyber(cfg: ScenarioConfig) -> None:

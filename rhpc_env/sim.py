@@ -17,11 +17,16 @@ One step k -> k + 1 (``../shared/DESIGN.md`` sections 2-4, the paper's Algorithm
    the residual received - predicted on fresh links;
 4. the attention scores, the SCADA reference (eq. ref_update) and the protocol (eqs. ctrl_gfl,
    ctrl_gfm) give the next setpoint increments s(k+1); GFL outputs are clipped to their limits;
-5. the power flow at the load of step k + 1 gives the measured x(k+1).
+5. the physics at the load of step k + 1 gives the measured x(k+1): under ``physics:
+   quasi_static`` one power flow (DESIGN.md 2); under ``physics: dynamic`` the RMS model of
+   :mod:`rhpc_env.grid.dynamics` integrated over the step (DESIGN.md 2b), whose GFLs lag their
+   commands inside it. There a GFL's x is its commanded increment s and a GFM's x its filtered
+   measured increment (P_m - P_DG) / |P_DG| (the same for Q).
 
 All randomness of an episode (load fluctuation, delays, losses, compromised links, attack draws)
 is drawn at reset from the member's own generator, so a member's trajectory does not depend on
-the rest of the batch. A member whose power flow fails is frozen (``alive`` False) and reported.
+the rest of the batch. A member whose power flow (or dynamic network solve) fails is frozen
+(``alive`` False) and reported.
 
 Performance: a step is a dozen compiled kernels (numba, ``cache=True``), one per stage and each
 looping over (member, receiver, sender): the channel (:func:`_deliver`, :func:`_receive`, one
@@ -57,7 +62,9 @@ from rhpc_env.control.protocols import step as protocol_step
 from rhpc_env.cyber.attacks import AttackState, ScriptedAttack, attack_from_scenario
 from rhpc_env.cyber.detectors import DetectorState, detect
 from rhpc_env.cyber.graph import CommGraph, build_graph
+from rhpc_env.grid import dynamics
 from rhpc_env.grid.dispatch import Dispatch, dispatch
+from rhpc_env.grid.dynamics import DynamicModel, DynamicsOutput, DynamicsState
 from rhpc_env.grid.loads import LoadProfile
 from rhpc_env.grid.powerflow import FeederModel, PowerFlowResult, build_feeder, solve
 
@@ -84,6 +91,7 @@ class SimParams:
     pcc_base: np.ndarray  # (2,) |P_pcc,sched|, |Q_pcc,sched| (MW, MVAr)
     pcc_usable: np.ndarray  # (2,) bool: grid-connected and |sched| >= min_base
     sigma: np.ndarray  # (3,) the configured attention sensitivities
+    dynamics: DynamicModel | None = None  # the primary dynamics (physics: dynamic), else None
 
     @property
     def n(self) -> int:
@@ -105,8 +113,10 @@ class SimState:
     act: np.ndarray  # (B, N, 2) activation flags a^ac_j(k)
     x_pcc: np.ndarray  # (B, 2) standardized PCC increment
     v: np.ndarray  # (B, n_bus) complex voltages (power-flow warm start)
-    p_out: np.ndarray  # (B, N) GFL output before the power flow (lag state), MW
-    q_out: np.ndarray  # (B, N)
+    # (B, N) what enters the physics, MW / MVAr: the setpoints, GFLs clipped; quasi-static with
+    # control.gfl_lag_s also lagged (the lag state); dynamic: the commands its GFLs lag behind
+    p_out: np.ndarray
+    q_out: np.ndarray
     sent: np.ndarray  # (D + 1, B, N, 2) the last D + 1 broadcasts, ring indexed by k % (D + 1)
     sent_act: np.ndarray  # (D + 1, B, N, 2) their activation flags
     stamp: np.ndarray  # (B, N, N) send step of the freshest packet held (-1: the initial x0)
@@ -124,6 +134,8 @@ class SimState:
     pcc_lost: np.ndarray  # (B, T) bool: the PCC measurement is lost at step k
     alive: np.ndarray  # (B,) bool: every power flow so far converged
     grid: PowerFlowResult = field(repr=False, default=None)  # type: ignore[assignment]
+    dyn: DynamicsState | None = field(repr=False, default=None)  # physics: dynamic only
+    dyn_out: DynamicsOutput | None = field(repr=False, default=None)  # its last network
 
     @property
     def batch(self) -> int:
@@ -146,6 +158,7 @@ class StepInfo:
     alarms: dict[str, np.ndarray]  # (B, N, N) bool per detector and 'any'
     residual: np.ndarray  # (B, N, N, 2)
     converged: np.ndarray  # (B,) this step's power flow converged
+    dyn_out: DynamicsOutput | None = None  # physics: dynamic, the network at the step's end
 
 
 def make_params(cfg: ScenarioConfig, predictor: str | Predictor | None = None) -> SimParams:
@@ -172,6 +185,7 @@ def make_params(cfg: ScenarioConfig, predictor: str | Predictor | None = None) -
         max_delay=int(math.floor(cfg.comm.tau_max_s / cfg.dt_s + 1e-9)),
         pcc_base=pcc_base, pcc_usable=(~np.array(cfg.islanded)) & (pcc_base >= cfg.min_base),
         sigma=np.asarray(cfg.control.attention.sigma, dtype=float),
+        dynamics=dynamics.build_dynamics(cfg, feeder=feeder) if cfg.physics == "dynamic" else None,
     )
 
 
@@ -218,8 +232,16 @@ def reset(
     p_set = np.tile(params.p_base, (batch, 1))
     q_set = np.tile(params.q_base, (batch, 1))
     load_path = np.stack(paths)
-    grid = _power_flow(params, load_path[:, 0], p_set, q_set, None)
-    x, x_pcc = _increments(params, grid)
+    p_load, q_load = _loads(params, load_path[:, 0])
+    if params.dynamics is None:
+        grid = solve(params.feeder, p_load, q_load, p_set, q_set)
+        dyn_state = dyn_out = None
+        p_meas, q_meas = grid.p_dg_mw, grid.q_dg_mvar
+    else:  # the equilibrium of the dispatch; x = 0 for GFLs (s = 0), P_m, Q_m for GFMs
+        dyn_state, dyn_out = dynamics.initialise(params.dynamics, p_load, q_load, p_set, q_set)
+        grid = dynamics.as_powerflow(dyn_out, dyn_state.v, p_load, q_load, p_set, q_set)
+        p_meas, q_meas = _gfm_measured(params.dynamics, dyn_state, p_set, q_set)
+    x, x_pcc = _increments(params, p_meas, q_meas, grid.p_pcc_mw, grid.q_pcc_mvar)
     s = np.zeros((batch, n, 2))
     act = activation(s, params.protocol)
     adj = params.graph.adj
@@ -238,7 +260,8 @@ def reset(
         compromised=np.stack(comp),
         attacked=np.ones(batch, dtype=bool) if attacked is None else np.asarray(attacked, bool),
         load_path=load_path, delays=np.stack(delays), lost=np.stack(lost),
-        pcc_lost=np.stack(pcc_lost), alive=grid.converged.copy(), grid=grid,
+        pcc_lost=np.stack(pcc_lost), alive=grid.converged.copy(), grid=grid, dyn=dyn_state,
+        dyn_out=dyn_out,
     )
 
 
@@ -269,10 +292,8 @@ def reset_members(
         "k", "x", "s", "ref", "act", "x_pcc", "v", "p_out", "q_out", "stamp", "held", "held_act",
         "compromised", "attacked", "load_path", "delays", "lost", "pcc_lost", "alive",
     )}
-    changes["grid"] = PowerFlowResult(**{
-        f.name: max(getattr(state.grid, f.name), getattr(new.grid, f.name))
-        if f.name == "iterations" else rows(getattr(state.grid, f.name), getattr(new.grid, f.name))
-        for f in dataclasses.fields(PowerFlowResult)})
+    for name in ("grid", "dyn", "dyn_out"):
+        changes[name] = _splice_rows(getattr(state, name), getattr(new, name), mask)
     changes["sent"] = rows(state.sent, new.sent, axis=1)
     changes["sent_act"] = rows(state.sent_act, new.sent_act, axis=1)
     changes["predictor"] = state.predictor.where(mask, _spread_rows(new.predictor, mask))
@@ -290,6 +311,23 @@ def reset_members(
             f: rows(getattr(state.attack, f), getattr(new.attack, f))
             for f in ("sign", "phase", "buffer") if getattr(state.attack, f) is not None})
     return replace(state, **changes)
+
+
+def _splice_rows(old, fresh, mask: np.ndarray):
+    """A copy of the dataclass ``old`` (batch-first arrays) with ``fresh``'s rows at the True
+    places of ``mask``; integer fields (iteration counts) take the larger. None stays None."""
+    if old is None:
+        return None
+    out = {}
+    for f in dataclasses.fields(old):
+        a, b = getattr(old, f.name), getattr(fresh, f.name)
+        if isinstance(a, np.ndarray):
+            a = a.copy()
+            a[mask] = b
+            out[f.name] = a
+        else:
+            out[f.name] = max(a, b)
+    return replace(old, **out)
 
 
 def _spread_rows(small, mask: np.ndarray):
@@ -324,16 +362,22 @@ def _load_kernel(total, base_p, share_p, base_q, share_q):  # pragma: no cover (
     return p_load, q_load
 
 
-def _power_flow(
-    params: SimParams, total: np.ndarray, p_set: np.ndarray, q_set: np.ndarray,
-    v_start: np.ndarray | None,
-) -> PowerFlowResult:
-    """Power flow at the total fluctuation ``total`` (B, 2) spread over the load buses."""
+def _loads(params: SimParams, total: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bus loads (B, n_bus) P and Q at the total fluctuation ``total`` (B, 2)."""
     feeder = params.feeder
-    p_load, q_load = _load_kernel(np.ascontiguousarray(total, dtype=float),
-                                  feeder.base_p_load_mw, params.load_share_p,
-                                  feeder.base_q_load_mvar, params.load_share_q)
-    return solve(feeder, p_load, q_load, p_set, q_set, v_start)
+    return _load_kernel(np.ascontiguousarray(total, dtype=float), feeder.base_p_load_mw,
+                        params.load_share_p, feeder.base_q_load_mvar, params.load_share_q)
+
+
+def _gfm_measured(
+    model: DynamicModel, state: DynamicsState, p_dg: np.ndarray, q_dg: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(B, N) P and Q whose increments are the controller's x under physics: dynamic: the GFMs'
+    filtered P_m, Q_m in their columns, ``p_dg`` / ``q_dg`` in the others."""
+    p, q = p_dg.copy(), q_dg.copy()
+    p[:, model.gfm_dg] = state.p_m_mw
+    q[:, model.gfm_dg] = state.q_m_mvar
+    return p, q
 
 
 @numba.njit(cache=True)
@@ -363,11 +407,12 @@ def _increments_kernel(p_dg, q_dg, p_pcc, q_pcc, p_base, q_base, plan_p, plan_q,
 @numba.njit(cache=True)
 def _advance(k, alive, converged, p_dg, q_dg, p_pcc, q_pcc, v_next, p_base, q_base, plan_p,
              plan_q, pcc_usable, pcc_base, x, s, s_next, ref, x_pcc, a_pcc, pinned, v, activate,
-             lo, hi, tol, is_gfm):  # pragma: no cover (compiled)
+             lo, hi, tol, is_gfm, commanded):  # pragma: no cover (compiled)
     """Steps 4-5's bookkeeping: the SCADA reference ref(k+1) (eq. ref_update, from x(k)), the
     activation flags of s(k+1), k + 1, and where the member's power flow converged (and all
     before did) the measured x(k+1), x_pcc and voltages and the new s and ref; elsewhere the old
-    ones. Also returns |N0| (the reference needs a pinned GFM)."""
+    ones. With ``commanded`` (physics: dynamic) a GFL's x(k+1) is its s(k+1). Also returns |N0|
+    (the reference needs a pinned GFM)."""
     b = k.shape[0]
     ok = np.empty(b, dtype=np.bool_)
     act = np.ones(s_next.shape)
@@ -381,18 +426,25 @@ def _advance(k, alive, converged, p_dg, q_dg, p_pcc, q_pcc, v_next, p_base, q_ba
         if ok[bb]:
             _increment_row(p_dg, q_dg, p_pcc, q_pcc, bb, p_base, q_base, plan_p, plan_q,
                            pcc_usable, pcc_base, out[0], out[3])
+            if commanded:
+                for i in range(is_gfm.shape[0]):
+                    if not is_gfm[i]:
+                        for m in range(2):
+                            out[0][bb, i, m] = s_next[bb, i, m]
             out[1][bb] = s_next[bb]
             out[2][bb] = ref_next[bb]
             out[4][bb] = v_next[bb]
     return (k + 1, ok) + out + (act, pinned_count(pinned))
 
 
-def _increments(params: SimParams, grid: PowerFlowResult) -> tuple[np.ndarray, np.ndarray]:
+def _increments(
+    params: SimParams, p_dg: np.ndarray, q_dg: np.ndarray, p_pcc: np.ndarray, q_pcc: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Measured x (B, N, 2) = (output - base) / |base|, and the PCC's x_pcc (B, 2)."""
     plan = params.dispatch
-    return _increments_kernel(grid.p_dg_mw, grid.q_dg_mvar, grid.p_pcc_mw, grid.q_pcc_mvar,
-                              params.p_base, params.q_base, float(plan.p_pcc_mw),
-                              float(plan.q_pcc_mvar), params.pcc_usable, params.pcc_base)
+    return _increments_kernel(p_dg, q_dg, p_pcc, q_pcc, params.p_base, params.q_base,
+                              float(plan.p_pcc_mw), float(plan.q_pcc_mvar), params.pcc_usable,
+                              params.pcc_base)
 
 
 @numba.njit(cache=True)
@@ -575,38 +627,57 @@ def step(
         params.protocol, state.x, state.s, used, scores, held_act, state.ref
     )
 
-    # 5. physical outputs and the power flow at the next step's load
+    # 5. physical outputs and the physics over the step at the next step's load
     p_out, q_out = _outputs(params, state, s_next)
-    grid = solve(feeder, p_load, q_load, p_out, q_out, state.v)
+    model = params.dynamics
+    if model is None:
+        grid = solve(feeder, p_load, q_load, p_out, q_out, state.v)
+        dyn_state = dyn_out = None
+        p_meas, q_meas = grid.p_dg_mw, grid.q_dg_mvar
+    else:
+        dyn_state, dyn_out = dynamics.step(model, state.dyn, p_load, q_load, p_out, q_out)
+        grid = dynamics.as_powerflow(dyn_out, dyn_state.v, p_load, q_load, p_out, q_out)
+        p_meas, q_meas = _gfm_measured(model, dyn_state, grid.p_dg_mw, grid.q_dg_mvar)
     plan, protocol = params.dispatch, params.protocol
     k_next, ok, x, s, ref, x_pcc, v, act, n0 = _advance(
-        k, state.alive, grid.converged, grid.p_dg_mw, grid.q_dg_mvar, grid.p_pcc_mw,
+        k, state.alive, grid.converged, p_meas, q_meas, grid.p_pcc_mw,
         grid.q_pcc_mvar, grid.v_complex, params.p_base, params.q_base, float(plan.p_pcc_mw),
         float(plan.q_pcc_mvar), params.pcc_usable, params.pcc_base, state.x, state.s, s_next,
         state.ref, state.x_pcc, a_pcc, protocol.pinned, state.v,
         protocol.kind != "traditional", protocol.lo, protocol.hi, protocol.boundary_tol,
-        protocol.is_gfm)
+        protocol.is_gfm, model is not None)
     if n0 == 0:
         reference_update(state.x, state.x_pcc, a_pcc, protocol.pinned)  # raises: N0 is empty
+    if dyn_state is not None and not ok.all():  # a failed row keeps its last good state
+        dyn_state = _where_rows(ok, dyn_state, state.dyn)
     new_state = SimState(
         k=k_next, x=x, s=s, ref=ref, act=act, x_pcc=x_pcc, v=v,
         p_out=p_out, q_out=q_out, sent=sent, sent_act=sent_act, stamp=stamp, held=held,
         held_act=held_act, predictor=pred_state, attention=att_state, detectors=det_state,
         attack=attack_state, compromised=state.compromised, attacked=state.attacked,
         load_path=state.load_path, delays=state.delays, lost=state.lost,
-        pcc_lost=state.pcc_lost, alive=ok, grid=grid,
+        pcc_lost=state.pcc_lost, alive=ok, grid=grid, dyn=dyn_state, dyn_out=dyn_out,
     )
     info = StepInfo(
         grid=grid, fresh=fresh, delivered=value, used=used, predicted=predicted, phi=phi,
         scores=scores,
         weights=weights, attention_weights=a_weights, alarms=alarms, residual=residual,
-        converged=grid.converged,
+        converged=grid.converged, dyn_out=dyn_out,
     )
     return new_state, info
 
 
+def _where_rows(ok: np.ndarray, new: DynamicsState, old: DynamicsState) -> DynamicsState:
+    """``new``'s rows where ``ok`` (B,), ``old``'s elsewhere."""
+    return DynamicsState(**{
+        f.name: np.where(ok.reshape((-1,) + (1,) * (getattr(new, f.name).ndim - 1)),
+                         getattr(new, f.name), getattr(old, f.name))
+        for f in dataclasses.fields(DynamicsState)})
+
+
 def _outputs(params: SimParams, state: SimState, s_next: np.ndarray) -> tuple[np.ndarray, ...]:
-    """DG injections for the power flow: setpoints from s(k+1); GFLs clipped (and lagged)."""
+    """DG injections for the physics: setpoints from s(k+1); GFLs clipped (and lagged by
+    ``control.gfl_lag_s``, which is 0 under physics: dynamic, its lag being inside)."""
     lag = params.cfg.control.gfl_lag_s
     alpha = min(1.0, params.cfg.dt_s / lag) if lag > 0 else -1.0  # -1: no lag
     return _outputs_kernel(s_next, params.p_base, params.q_base, params.p_lim, params.q_lim,

@@ -7,10 +7,12 @@ trajectories; ``case_metrics`` turns them into the quantities of the paper's Sec
 (delays up to 20 ms, packet loss alpha = 0.1, unbounded FDI from t = 2 s on randomly chosen links,
 f = 1), with (``rhpc``) or without (``traditional``) the activation function.
 
-Saturation, for the "active DGs" of the error band, is physical: a GFL whose output sits at a
-limit (within ``SAT_TOL_MW``) is saturated in that dimension. Under RHPC this is exactly its
-activation flag; under the traditional rule (no activation) it is where its output is clipped
-while its setpoint winds up. Both protocols are thus scored on the same set of units.
+Saturation, for the "active DGs" of the error band, is physical: a GFL whose clipped command
+(what its inner loop is told to produce: under ``physics: quasi_static`` its output itself)
+sits at a limit (within ``SAT_TOL_MW``) is saturated in that dimension. Under RHPC this is
+exactly its activation flag; under the traditional rule (no activation) it is where its command
+is clipped while its setpoint winds up. Both protocols are thus scored on the same set of units.
+(Under ``physics: dynamic`` the output approaches the limit only exponentially, tau_gfl.)
 """
 
 from __future__ import annotations
@@ -31,14 +33,16 @@ PAPER_ATTACK = "exponential"
 
 
 def case_study_config(
-    mode: str, protocol: str = "rhpc", attack: str | None = PAPER_ATTACK
+    mode: str, protocol: str = "rhpc", attack: str | None = PAPER_ATTACK,
+    physics: str | None = None,
 ) -> ScenarioConfig:
-    """The packaged scenario with the paper's mixed faults and the chosen protocol."""
+    """The packaged scenario with the paper's mixed faults and the chosen protocol (and
+    ``physics``, default the scenario's)."""
     cfg = load_config(mode)
     control = dataclasses.replace(cfg.control, protocol=protocol)
     fdi = dataclasses.replace(cfg.fdi, attack=attack, start_s=2.0, f=1, per_node=1, links=None)
     comm = dataclasses.replace(cfg.comm, tau_max_s=0.02, loss_prob=0.1)
-    return dataclasses.replace(cfg, control=control, fdi=fdi, comm=comm)
+    return cfg.replace(control=control, fdi=fdi, comm=comm, physics=physics or cfg.physics)
 
 
 @dataclass
@@ -53,6 +57,8 @@ class CaseRun:
     ref: np.ndarray  # (B, T + 1, 2)
     p_mw: np.ndarray  # (B, T + 1, N) DG active power
     q_mvar: np.ndarray  # (B, T + 1, N)
+    p_cmd_mw: np.ndarray  # (B, T + 1, N) the injections commanded (GFLs clipped, see SimState)
+    q_cmd_mvar: np.ndarray  # (B, T + 1, N)
     p_pcc_mw: np.ndarray  # (B, T + 1)
     q_pcc_mvar: np.ndarray
     load_p_mw: np.ndarray  # (B, T + 1) total load fluctuation
@@ -66,10 +72,10 @@ class CaseRun:
 
     @property
     def saturated(self) -> np.ndarray:
-        """(B, T + 1, N, 2) GFL output at a limit in P / Q (never for GFMs)."""
-        p, lim_p, lim_q = self.p_mw, self.params.p_lim, self.params.q_lim
+        """(B, T + 1, N, 2) GFL command at a limit in P / Q (never for GFMs)."""
+        p, lim_p, lim_q = self.p_cmd_mw, self.params.p_lim, self.params.q_lim
         at_p = (p <= lim_p[:, 0] + SAT_TOL_MW) | (p >= lim_p[:, 1] - SAT_TOL_MW)
-        q = self.q_mvar
+        q = self.q_cmd_mvar
         at_q = (q <= lim_q[:, 0] + SAT_TOL_MW) | (q >= lim_q[:, 1] - SAT_TOL_MW)
         return np.stack([at_p, at_q], axis=-1) & ~self.params.feeder.is_gfm[:, None]
 
@@ -87,7 +93,8 @@ def run_case(
     state = sim.reset(params, sim.rngs_from_seeds(seeds))
     batch, n = len(seeds), cfg.n_dg
     rec: dict[str, list] = {k: [] for k in (
-        "x", "s", "ref", "p", "q", "pp", "qp", "f", "alarms", "chi2", "cusum", "attention", "w")}
+        "x", "s", "ref", "p", "q", "pc", "qc", "pp", "qp", "f", "alarms", "chi2", "cusum",
+        "attention", "w")}
     no_links = np.zeros((batch, n, n), dtype=bool)
 
     def record(st: sim.SimState, info: sim.StepInfo | None) -> None:
@@ -97,6 +104,8 @@ def run_case(
         rec["ref"].append(st.ref)
         rec["p"].append(g.p_dg_mw)
         rec["q"].append(g.q_dg_mvar)
+        rec["pc"].append(st.p_out)
+        rec["qc"].append(st.q_out)
         rec["pp"].append(g.p_pcc_mw)
         rec["qp"].append(g.q_pcc_mvar)
         rec["f"].append(g.freq_dev_hz)
@@ -115,6 +124,7 @@ def run_case(
     return CaseRun(
         cfg=cfg, params=params, t=np.arange(cfg.episode_steps + 1) * cfg.dt_s,
         x=arr["x"], s=arr["s"], ref=arr["ref"], p_mw=arr["p"], q_mvar=arr["q"],
+        p_cmd_mw=arr["pc"], q_cmd_mvar=arr["qc"],
         p_pcc_mw=arr["pp"], q_pcc_mvar=arr["qp"],
         load_p_mw=state.load_path[:, :, 0], load_q_mvar=state.load_path[:, :, 1],
         freq_hz=arr["f"], alarms=arr["alarms"],

@@ -83,6 +83,15 @@ def test_bad_params_name_the_field(field, value):
         dyn.DynamicsParams(**{field: value})
 
 
+def test_params_are_the_config_section():
+    """The config's ``dynamics`` section is DynamicsParams (re-exported here) and the model's
+    default parameters."""
+    cfg = load_config("islanded")
+    cfg = cfg.replace(dynamics=dataclasses.replace(cfg.dynamics, x_c_pu=0.1))
+    assert isinstance(cfg.dynamics, dyn.DynamicsParams)
+    assert dyn.build_dynamics(cfg).params.x_c_pu == 0.1
+
+
 def test_too_coarse_substep_names_substeps(case):
     cfg, feeder = case[0], case[1]
     with pytest.raises(ConfigError, match="dynamics.substeps"):

@@ -721,7 +721,10 @@ class RHPCCore:
         (arrays of that env, scalars as Python bool / int / float / str); see the spec.
 
         Every array is new on each call or a view of arrays the sim made new on this step (the
-        constant ones are copied), so info from different steps never shares memory.
+        constant ones are copied), so info from different steps never shares memory. Under
+        ``physics: dynamic`` "grid" also holds ``freq_hz``, ``delta_rad`` and
+        ``current_limited`` (per GFM: frequency deviation, internal angle, current cap acting)
+        and ``p_cmd_mw`` / ``q_cmd_mvar`` (per DG: the commands beside the measured outputs).
         """
         st = self.state
         g = st.grid
@@ -754,6 +757,11 @@ class RHPCCore:
             "compromised": st.compromised[r].copy(),
             "phi": self._src.phi[r],
         }
+        if st.dyn is not None:  # physics: dynamic
+            info["grid"].update(
+                freq_hz=st.dyn_out.freq_gfm_hz[r], delta_rad=st.dyn.delta_rad[r],
+                p_cmd_mw=st.p_out[r], q_cmd_mvar=st.q_out[r],
+                current_limited=st.dyn_out.current_limited[r])
         if self.suite is not None:
             names = self.suite.names
             info["attack"] = self.suite.names_array[self._kind] if row is None else \

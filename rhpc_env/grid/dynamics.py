@@ -1,8 +1,9 @@
 """Primary dynamics: an RMS (phasor) model of droop/VSM grid-forming and lagged grid-following DGs.
 
 ``../shared/DESIGN.md`` section 2b. B microgrids are integrated at once, ``substeps`` sub-steps of
-h = dt / substeps per secondary step, with the network algebraic at every sub-step. This module
-stands alone (params, state, pure functions); the simulator does not call it yet.
+h = dt / substeps per secondary step, with the network algebraic at every sub-step. The simulator
+(:mod:`rhpc_env.sim`) calls it under ``physics: dynamic``; its parameters are the config's
+``dynamics`` section (:class:`rhpc_env.config.DynamicsParams`, re-exported here).
 
 Units: powers in MW / MVAr (network solve in pu on the feeder's ``sn_mva`` = 10 MVA), voltages in
 pu of 12.66 kV, angles in rad, frequency deviations in Hz (nominal f_0 = 60 Hz for case33bw; only
@@ -72,56 +73,10 @@ from functools import cached_property
 import numba
 import numpy as np
 
-from rhpc_env.config import ConfigError, ScenarioConfig
-from rhpc_env.grid.powerflow import FeederModel, build_feeder, solve
+from rhpc_env.config import DynamicsParams, ScenarioConfig
+from rhpc_env.grid.powerflow import FeederModel, PowerFlowResult, build_feeder, solve
 
 TWO_PI = 2.0 * math.pi
-
-
-@dataclass(frozen=True)
-class DynamicsParams:
-    """Parameters of the primary dynamics, validated on construction (:class:`ConfigError`).
-
-    Attributes:
-        tau_f_s: GFM power-filter time constant tau_f (s), (0, 1]. Default 0.05 s, inside the
-            10-100 ms of the droop literature (the power-measurement low-pass filter of Pogaku,
-            Prodanovic and Green 2007, corner of a few Hz; DESIGN.md 2b); it sets the VSM
-            inertia M = tau_f / m_p (D'Arco and Suul 2014).
-        tau_gfl_s: GFL inner-loop time constant tau_gfl (s), (0, 1]. Default 0.1 s, DESIGN.md
-            2b's default: a grid-feeding unit's power loop tracking its reference (Rocabert et
-            al. 2012, grid-feeding converters) an order slower than the GFM filter.
-        x_c_pu: GFM coupling reactance X_c (pu on the DG's rating |P_DG + j Q_DG|), (0, 1].
-            Default 0.05 pu, the low end of the 0.05-0.15 pu usually assumed for an inverter's
-            output filter plus coupling transformer; DESIGN.md 2b's estimate of the swing mode
-            (near 5 Hz, damping ratio near 0.3, with m_p = 0.5 Hz/MW and tau_f = 0.05 s) is for
-            this value (measured: 4.9 Hz, 0.30).
-        substeps: sub-steps per secondary step, [1, 1000]; 10 gives h = 1 ms at dt = 10 ms.
-        current_limit_pu: optional cap on a GFM's |I| as a multiple of its rated current,
-            (0, 10]; None (default): unlimited.
-    """
-
-    tau_f_s: float = 0.05
-    tau_gfl_s: float = 0.1
-    x_c_pu: float = 0.05
-    substeps: int = 10
-    current_limit_pu: float | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("tau_f_s", "tau_gfl_s", "x_c_pu"):
-            _check_range(getattr(self, name), f"dynamics.{name}", 1.0)
-        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or not (
-                1 <= self.substeps <= 1000):
-            raise ConfigError(f"dynamics.substeps: allowed range is integers in [1, 1000], "
-                              f"got {self.substeps!r}")
-        if self.current_limit_pu is not None:
-            _check_range(self.current_limit_pu, "dynamics.current_limit_pu", 10.0)
-
-
-def _check_range(value: object, path: str, upper: float) -> None:
-    """``value`` must be a finite number in (0, upper]; else a ConfigError naming ``path``."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    if not (ok and math.isfinite(value) and 0.0 < value <= upper):
-        raise ConfigError(f"{path}: allowed range is (0, {upper:g}], got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -243,8 +198,9 @@ class DynamicsOutput:
 def build_dynamics(
     cfg: ScenarioConfig, params: DynamicsParams | None = None, feeder: FeederModel | None = None
 ) -> DynamicModel:
-    """The dynamic model of a scenario (``feeder``: its power-flow model, built if not given)."""
-    params = params or DynamicsParams()
+    """The dynamic model of a scenario (``params``: default the scenario's ``dynamics``
+    section; ``feeder``: its power-flow model, built if not given)."""
+    params = params or cfg.dynamics
     feeder = feeder or build_feeder(cfg)
     gfm = np.flatnonzero(feeder.is_gfm)
     gfl = np.flatnonzero(~feeder.is_gfm)
@@ -267,17 +223,15 @@ def build_dynamics(
         y_slack = feeder.ybus[slack].copy()
     pos = {int(b): k for k, b in enumerate(solve_bus)}
     lim = np.array([[*dg.p_limits, *dg.q_limits] for dg in cfg.dgs])[gfl]
+    params.check_step(cfg.dt_s)
     h_s = cfg.dt_s / params.substeps
-    for name in ("tau_f_s", "tau_gfl_s"):
-        if h_s > 0.1 * getattr(params, name):
-            raise ConfigError(f"dynamics.substeps: h = dt / substeps = {h_s:g} s must be <= "
-                              f"0.1 {name} = {0.1 * getattr(params, name):g} s; raise substeps")
     return DynamicModel(
         feeder=feeder, params=params, dt_s=cfg.dt_s, h_s=h_s, islanded=cfg.islanded,
         sn_mva=feeder.sn_mva, solve_bus=solve_bus, col_ptr=col_ptr, row_idx=row_idx,
         l_val=l_val, d_inv=d_inv, i_slack=i_slack, slack=slack, y_slack=y_slack, gfm_dg=gfm,
-        gfm_pos=np.array([pos[int(b)] for b in feeder.dg_bus[gfm]]), gfl_dg=gfl,
-        gfl_pos=np.array([pos[int(b)] for b in feeder.dg_bus[gfl]]), x_c=x_c, i_max=i_max,
+        gfm_pos=np.array([pos[int(b)] for b in feeder.dg_bus[gfm]], dtype=np.int64), gfl_dg=gfl,
+        gfl_pos=np.array([pos[int(b)] for b in feeder.dg_bus[gfl]], dtype=np.int64), x_c=x_c,
+        i_max=i_max,
         m_p=np.array([cfg.dgs[i].droop_p_hz_per_mw for i in gfm]),
         n_q=np.array([cfg.dgs[i].droop_q_pu_per_mvar for i in gfm]),
         p_lim=np.ascontiguousarray(lim[:, :2]), q_lim=np.ascontiguousarray(lim[:, 2:]),
@@ -369,6 +323,23 @@ def solve_network(
 ) -> DynamicsOutput:
     """The network alone at ``state`` (no time advance), warm-started from ``state.v``."""
     return _run(model, state, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, 0)[1]
+
+
+def as_powerflow(
+    out: DynamicsOutput, v: np.ndarray, p_load_mw: np.ndarray, q_load_mvar: np.ndarray,
+    p_cmd_mw: np.ndarray, q_cmd_mvar: np.ndarray,
+) -> PowerFlowResult:
+    """``out`` as the quasi-static result the simulator reads (``v``: the state's complex bus
+    voltages; loads and clipped commands (B, .) of the step). ``mismatch_*`` is what the DGs
+    supply beyond their commands, sum_i (P_i - P_cmd,i): the quasi-static value in both modes
+    (islanded the GFMs' droop share, grid-connected 0) once settled."""
+    return PowerFlowResult(
+        vm_pu=out.vm_pu, va_degree=out.va_degree, p_dg_mw=out.p_dg_mw, q_dg_mvar=out.q_dg_mvar,
+        p_pcc_mw=out.p_pcc_mw, q_pcc_mvar=out.q_pcc_mvar, p_loss_mw=out.p_loss_mw,
+        q_loss_mvar=out.q_loss_mvar, mismatch_p_mw=(out.p_dg_mw - p_cmd_mw).sum(axis=1),
+        mismatch_q_mvar=(out.q_dg_mvar - q_cmd_mvar).sum(axis=1), freq_dev_hz=out.freq_dev_hz,
+        v_complex=v, p_load_mw=p_load_mw, q_load_mvar=q_load_mvar, converged=out.converged,
+        iterations=out.iterations)
 
 
 def _clip_commands(
