@@ -35,11 +35,13 @@ _TEMPORARY = re.compile(r"^\..+\.[a-z0-9_]{8}(\.[^.]+)?$")
 """The names :func:`atomic_save` gives its temporaries (``tempfile.mkstemp``'s 8 characters)."""
 
 
-def remove_stale_temporaries(folder: Path) -> list[Path]:
-    """Delete the temporaries an interrupted :func:`atomic_save` left in ``folder`` (call it only
-    where no other process is writing); returns what was deleted."""
+def remove_stale_temporaries(folder: Path, recursive: bool = False) -> list[Path]:
+    """Delete the temporaries an interrupted :func:`atomic_save` left in ``folder`` (and, with
+    ``recursive``, in its subfolders; call it only where no other process is writing); returns
+    what was deleted."""
     folder = Path(folder)
-    stale = [f for f in folder.glob(".*") if f.is_file() and _TEMPORARY.match(f.name)]
+    found = folder.rglob(".*") if recursive else folder.glob(".*")
+    stale = [f for f in found if f.is_file() and _TEMPORARY.match(f.name)]
     for f in stale:
         f.unlink(missing_ok=True)
     return stale

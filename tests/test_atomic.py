@@ -35,3 +35,15 @@ def test_remove_stale_temporaries_only_removes_killed_writes(tmp_path):
     assert len(removed) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == [
         ".gitignore", ".hidden", "ckpt_000000256.zip", "latest.json"]
+
+
+def test_remove_stale_temporaries_recursive_reaches_subfolders(tmp_path):
+    sub = tmp_path / "checkpoints"
+    sub.mkdir()
+    fd, tmp = tempfile.mkstemp(dir=sub, prefix=".ckpt_000000512.zip.", suffix=".zip")
+    os.close(fd)
+    (sub / "ckpt_000000256.zip").write_text("x")
+    assert remove_stale_temporaries(tmp_path) == []
+    assert [p.name for p in remove_stale_temporaries(tmp_path, recursive=True)] == [
+        os.path.basename(tmp)]
+    assert [p.name for p in sub.iterdir()] == ["ckpt_000000256.zip"]

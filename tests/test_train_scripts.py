@@ -1,4 +1,5 @@
-"""The training scripts end to end with tiny budgets (subprocesses), and checkpoint resume."""
+"""The training scripts end to end with tiny budgets (subprocesses), in their run folders, and
+resume after a SIGKILL (tests/test_training_reliability.py checks the other guarantees)."""
 
 import json
 import os
@@ -24,11 +25,15 @@ def run(script, *args, timeout=300):
 
 def test_adversary_smoke(tmp_path):
     out = tmp_path / "adv"
-    text = run("adversary.py", "--total-timesteps", 256, *TINY_PPO, "--out", out)
-    rep = json.loads((out / "report.json").read_text())
+    text = run("adversary.py", "--total-timesteps", 256, *TINY_PPO, "--out", out,
+               "--run-name", "smoke")
+    assert json.loads((out / "latest.json").read_text()) == {"run": "smoke"}
+    run_dir = out / "smoke"
+    rep = json.loads((run_dir / "report.json").read_text())
     assert rep["total_timesteps"] == 256
     assert set(rep["attackers"]) >= {"learned", "bias", "covert", "exponential"}
-    assert (out / "model.zip").is_file() and "stealthy" in (out / "report.md").read_text()
+    assert (run_dir / "model.zip").is_file() and "stealthy" in (run_dir / "report.md").read_text()
+    assert json.loads((run_dir / "args.json").read_text())["total_timesteps"] == 256
     assert "strongest scripted" in text
 
 
@@ -36,10 +41,10 @@ def test_adversary_resume_after_interrupt(tmp_path):
     out = tmp_path / "adv"
     total = 2048
     args = [sys.executable, str(ROOT / "train" / "adversary.py"), "--total-timesteps", total,
-            "--checkpoint-every", 256, *TINY_PPO, "--out", out]
+            "--checkpoint-every", 256, *TINY_PPO, "--out", out, "--run-name", "r"]
     proc = subprocess.Popen([str(a) for a in args], cwd=ROOT, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
-    latest = out / "checkpoints" / "latest.json"
+    latest = out / "r" / "checkpoints" / "latest.json"
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None and not latest.is_file():
         time.sleep(0.2)
@@ -48,27 +53,27 @@ def test_adversary_resume_after_interrupt(tmp_path):
     proc.wait()
     interrupted_at = json.loads(latest.read_text())["steps"]
     assert 0 < interrupted_at < total
-    text = run("adversary.py", "--total-timesteps", total, "--checkpoint-every", 256,
-               *TINY_PPO, "--out", out, "--resume")
-    assert "resuming from" in text
-    rep = json.loads((out / "report.json").read_text())
+    text = run("adversary.py", "--resume", "--out", out)  # the run's saved arguments
+    assert f"resuming from {out / 'r' / 'checkpoints'}" in text
+    rep = json.loads((out / "r" / "report.json").read_text())
     assert rep["total_timesteps"] == total
     from stable_baselines3 import PPO
 
-    assert PPO.load(out / "model.zip", device="cpu").num_timesteps == total
-    checkpoint = out / "checkpoints" / json.loads(latest.read_text())["file"]
-    assert PPO.load(checkpoint, device="cpu").num_timesteps >= interrupted_at
+    assert PPO.load(out / "r" / "model.zip", device="cpu").num_timesteps == total
+    checkpoint = out / "r" / "checkpoints" / json.loads(latest.read_text())["file"]
+    assert PPO.load(checkpoint, device="cpu").num_timesteps == total
     assert not list(out.rglob(".*.zip")), "a temporary file was left behind"
 
 
 def test_defender_smoke(tmp_path):
     out = tmp_path / "def"
     run("defender.py", "--rounds", 1, "--defender-steps", 128, "--attacker-steps", 128,
-        *TINY_PPO, "--out", out)
-    rep = json.loads((out / "report.json").read_text())
+        *TINY_PPO, "--out", out, "--run-name", "smoke")
+    rep = json.loads((out / "smoke" / "report.json").read_text())
     assert set(rep["defenders"]) == {"paper sigma", "RL-tuned"}
     assert "learned" in rep["defenders"]["RL-tuned"]
-    assert json.loads((out / "state.json").read_text())["rounds_done"] == 1
+    assert json.loads((out / "smoke" / "state.json").read_text())["rounds_done"] == 1
+    assert (out / "smoke" / "rounds" / "round_001" / "defender.zip").is_file()
 
 
 def test_evaluate_smoke(tmp_path):
@@ -92,9 +97,11 @@ def test_reproduce_smoke(tmp_path):
 
 def test_bad_argument_is_a_clear_error(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "train" / "adversary.py"), "--env",
-                           "RHPC-Nope-v0", "--out", str(tmp_path)], cwd=ROOT,
+                           "RHPC-Nope-v0", "--out", str(tmp_path / "adv")], cwd=ROOT,
                           capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "--env must be" in proc.stdout + proc.stderr
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "--env must be an attacker view" in proc.stderr
+    assert not (tmp_path / "adv").exists()
 
 
 @pytest.mark.slow

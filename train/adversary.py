@@ -2,19 +2,27 @@
 
     python train/adversary.py                      # defaults: configs/train/adversary.yaml
     python train/adversary.py --env RHPC-GridConnected-v0 --total-timesteps 1000000
-    python train/adversary.py --resume             # continue from the last checkpoint
+    python train/adversary.py --resume             # continue the latest run (--run-name: that one)
+    python train/adversary.py --run-name NAME --overwrite   # replace run NAME
 
 Stable-Baselines3 PPO on the batched vector env of the attacker's view (``RHPC-Islanded-v0`` by
 default: the paper's RHPC defender with its fixed sigma inside). The attacker's reward is its
 damage against the attack-free twin minus a penalty per detector alarm on its links minus an
-energy cost (see ``rhpc_env.envs.parallel.RHPCParallelEnv``). A progress bar, tensorboard logs
-under ``<out>/tb``, atomic checkpoints every ``--checkpoint-every`` steps, ``--resume``.
+energy cost (see ``rhpc_env.envs.parallel.RHPCParallelEnv``).
 
-At the end it saves ``<out>/model.zip`` and writes ``<out>/report.json`` and ``report.md``:
-damage, alarm rate and time to detection of the learned attacker beside every scripted attack
-(``configs/attacks``, acting through the same action space), on held-out seeds, and whether the
-learned attacker is *stealthy*: more damage than the strongest scripted attack at an alarm rate
-no higher than that attack's.
+Every run writes its own folder ``<out>/<run name>/`` (default name
+``<env>__seed<seed>__<UTC time>``, or ``--run-name``) and ``<out>/latest.json`` names the
+newest. A run folder holds ``args.json`` (written first), tensorboard logs under ``tb/``,
+atomic checkpoints under ``checkpoints/`` (every ``--checkpoint-every`` steps and at the end)
+and, at the end, ``model.zip`` and ``report.json`` / ``report.md``: damage, alarm rate and time
+to detection of the learned attacker beside every scripted attack (``configs/attacks``, acting
+through the same action space), on held-out seeds, and whether the learned attacker is
+*stealthy*: more damage than the strongest scripted attack at an alarm rate no higher than
+that attack's.
+
+``--resume`` continues a run from its newest checkpoint that loads (a torn one is skipped, and
+said so) with the arguments in its ``args.json``; of the flags given with it, only those in
+``MAY_CHANGE`` may differ from the run's (a larger ``--total-timesteps`` extends it).
 """
 
 from __future__ import annotations
@@ -34,19 +42,35 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
 from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize  # noqa: E402
 
+from rhpc_env.config import ConfigError  # noqa: E402
 from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
-from rhpc_env.envs.registration import GYM_IDS  # noqa: E402
 from rhpc_env.envs.vector import RHPCVecEnv  # noqa: E402
 from rhpc_env.evaluation import Matchup, evaluate, save_options, summarise  # noqa: E402
 from rhpc_env.training import (  # noqa: E402
+    SEED,
     AtomicCheckpoint,
     ProgressBar,
+    Range,
+    RunError,
+    announce_compile,
     atomic_save_model,
     atomic_save_normalization,
     atomic_write_bytes,
     atomic_write_json,
-    latest_checkpoint,
+    begin_run,
+    check_layers,
+    check_ranges,
+    check_rollout,
+    checkpoints,
+    default_run_name,
+    env_mode,
+    explicit_flags,
+    fail,
+    load_newest,
+    make_env_options,
+    note_unreadable,
+    open_run,
     parse_args,
     vecnormalize_path,
 )
@@ -54,7 +78,8 @@ from rhpc_env.training import (  # noqa: E402
 
 @dataclass(frozen=True)
 class Args:
-    """The run's arguments (defaults in configs/train/adversary.yaml)."""
+    """The run's arguments (defaults in configs/train/adversary.yaml, allowed values in
+    :data:`RULES` and :func:`validate`)."""
 
     env: str = "RHPC-Islanded-v0"
     num_envs: int = 16
@@ -73,7 +98,9 @@ class Args:
     eval_seed_start: int = 100_000
     threads: int = 2
     out: str = "runs/adversary"
+    run_name: str | None = None
     resume: bool = False
+    overwrite: bool = False
     phi_max: float = 0.02
     rate_form: bool = True
     knowledge: str = "full"
@@ -83,63 +110,98 @@ class Args:
     log_std_init: float = -1.0
 
 
+RULES = {
+    "num_envs": Range(1),
+    "total_timesteps": Range(1),
+    "n_steps": Range(1),
+    "n_epochs": Range(1),
+    "learning_rate": Range(0, 1, lo_open=True),
+    "gamma": Range(0, 1, lo_open=True),
+    "gae_lambda": Range(0, 1),
+    "ent_coef": Range(0, 1),
+    "seed": SEED,
+    "checkpoint_every": Range(1),
+    "eval_seeds": Range(1),
+    "eval_seed_start": SEED,
+    "threads": Range(1),
+    "log_std_init": Range(-20, 2),
+}
+"""Allowed ranges of the numeric arguments (the env options are EnvOptions' own rules)."""
+
+MAY_CHANGE = ("total_timesteps", "checkpoint_every", "eval_seeds", "eval_seed_start", "threads")
+"""What ``--resume`` may change: the budget, checkpointing, evaluation, threads, not what is
+learned."""
+
+
+def validate(args: Args) -> None:
+    """A :class:`ConfigError` naming the first argument outside its allowed values."""
+    check_ranges(args, RULES)
+    check_layers("net_arch", args.net_arch)
+    check_rollout(args.n_steps, args.num_envs, args.batch_size)
+    env_mode(args.env, "Attacker")
+    env_options(args)
+
+
 def env_options(args: Args) -> EnvOptions:
-    return EnvOptions(phi_max=args.phi_max, rate_form=args.rate_form,
-                      knowledge=args.knowledge, lambda_alarm=args.lambda_alarm,
-                      energy_cost=args.energy_cost)
+    return make_env_options(phi_max=args.phi_max, rate_form=args.rate_form,
+                            knowledge=args.knowledge, lambda_alarm=args.lambda_alarm,
+                            energy_cost=args.energy_cost)
 
 
 def scenario(args: Args) -> str:
-    if args.env not in GYM_IDS or GYM_IDS[args.env][1] != "Attacker":
-        attackers = [k for k, (_, view) in GYM_IDS.items() if view == "Attacker"]
-        raise SystemExit(f"--env must be an attacker view, one of {attackers}; got {args.env!r}")
-    return GYM_IDS[args.env][0]
+    return env_mode(args.env, "Attacker")
 
 
-def make_env(args: Args, resume_from: Path | None = None) -> VecEnv:
-    """The batched vector env of the attacker's view, env b seeded with seed + b, behind
-    ``VecNormalize`` (observations and rewards; its statistics restored when resuming)."""
+def make_env(args: Args) -> VecEnv:
+    """The batched vector env of the attacker's view, env b seeded with seed + b."""
     opts = dataclasses.asdict(env_options(args))
     env = RHPCVecEnv(args.num_envs, scenario(args), role="attacker", infos="minimal", **opts)
     env.seed(args.seed)
-    env = VecMonitor(env)
-    if not args.normalize:
-        return env
-    saved = vecnormalize_path(resume_from) if resume_from is not None else None
-    if saved is not None and saved.is_file():
-        return VecNormalize.load(str(saved), env)
-    return VecNormalize(env, norm_obs=True, norm_reward=True, gamma=args.gamma)
+    return VecMonitor(env)
 
 
-def train(args: Args, out: Path) -> tuple[PPO, float]:
-    """Train (or resume) PPO; returns the model and the wall time of this call's training."""
-    ckpt_dir = out / "checkpoints"
-    resume_from = latest_checkpoint(ckpt_dir) if args.resume else None
-    env = make_env(args, resume_from)
-    if resume_from is not None:
-        model = PPO.load(resume_from, env=env, device="cpu", tensorboard_log=str(out / "tb"))
-        print(f"resuming from {resume_from} at step {model.num_timesteps}")
-    else:
-        if args.resume:
-            print(f"no checkpoint in {ckpt_dir}: starting afresh")
-        model = PPO(
-            "MlpPolicy", env, n_steps=args.n_steps, batch_size=args.batch_size,
-            n_epochs=args.n_epochs, learning_rate=args.learning_rate, gamma=args.gamma,
-            gae_lambda=args.gae_lambda, ent_coef=args.ent_coef, seed=args.seed, device="cpu",
-            policy_kwargs={"net_arch": list(args.net_arch), "log_std_init": args.log_std_init},
-            tensorboard_log=str(out / "tb"),
-            verbose=0,
-        )
-    remaining = args.total_timesteps - model.num_timesteps
+def new_model(args: Args, folder: Path) -> PPO:
+    """A fresh PPO on the env, behind ``VecNormalize`` (observations and rewards) if asked."""
+    env = make_env(args)
+    if args.normalize:
+        env = VecNormalize(env, norm_obs=True, norm_reward=True, gamma=args.gamma)
+    return PPO(
+        "MlpPolicy", env, n_steps=args.n_steps, batch_size=args.batch_size,
+        n_epochs=args.n_epochs, learning_rate=args.learning_rate, gamma=args.gamma,
+        gae_lambda=args.gae_lambda, ent_coef=args.ent_coef, seed=args.seed, device="cpu",
+        policy_kwargs={"net_arch": list(args.net_arch), "log_std_init": args.log_std_init},
+        tensorboard_log=str(folder / "tb"),
+        verbose=0,
+    )
+
+
+def resumed_model(args: Args, folder: Path) -> PPO:
+    """The run's newest checkpoint that loads, with its ``VecNormalize`` statistics."""
+    env = make_env(args)
+    note_unreadable(folder / "checkpoints" / "latest.json")
+
+    def load(path: Path) -> PPO:
+        venv = VecNormalize.load(str(vecnormalize_path(path)), env) if args.normalize else env
+        return PPO.load(path, env=venv, device="cpu", tensorboard_log=str(folder / "tb"))
+
+    model, _ = load_newest(checkpoints(folder / "checkpoints"), load,
+                           f"checkpoint in {folder / 'checkpoints'}")
+    return model
+
+
+def train(args: Args, model: PPO, folder: Path) -> float:
+    """Train up to ``--total-timesteps`` (whole rollouts); returns this call's training time."""
+    done = model.num_timesteps
     start = time.perf_counter()
-    if remaining > 0:
-        model.learn(
-            total_timesteps=remaining, reset_num_timesteps=resume_from is None,
-            tb_log_name="ppo",
-            callback=[ProgressBar(args.total_timesteps, "attacker"),
-                      AtomicCheckpoint(ckpt_dir, args.checkpoint_every)],
-        )
-    return model, time.perf_counter() - start
+    if done >= args.total_timesteps:
+        print(f"the run is at {done} steps (--total-timesteps {args.total_timesteps}): "
+              f"nothing to train")
+        return 0.0
+    model.learn(total_timesteps=args.total_timesteps - done, reset_num_timesteps=done == 0,
+                tb_log_name="ppo",
+                callback=[ProgressBar("attacker"),
+                          AtomicCheckpoint(folder / "checkpoints", args.checkpoint_every)])
+    return time.perf_counter() - start
 
 
 def report(args: Args, model_path: Path) -> dict:
@@ -165,7 +227,7 @@ def report_markdown(rep: dict, args: Args, seconds: float) -> str:
     lines = [
         f"# Learned FDI attacker on {rep['env']}",
         "",
-        f"PPO, {args.total_timesteps} env steps ({args.num_envs} envs), trained in "
+        f"PPO, {rep['total_timesteps']} env steps ({args.num_envs} envs), trained in "
         f"{seconds:.0f} s. Evaluation: {len(rep['seeds'])} held-out seeds "
         f"({rep['seeds'][0]}..{rep['seeds'][-1]}), one 6 s episode each, RHPC defender.",
         "",
@@ -192,24 +254,32 @@ def report_markdown(rep: dict, args: Args, seconds: float) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(Args, "adversary", argv, description=__doc__)
-    torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    model, train_s = train(args, out)
-    model_path = out / "model.zip"
+    try:
+        args, folder = open_run(args, explicit_flags(Args, argv),
+                                default_run_name(args.env, args.seed), MAY_CHANGE)
+        validate(args)
+        torch.set_num_threads(args.threads)
+        announce_compile()
+        model = resumed_model(args, folder) if args.resume else new_model(args, folder)
+    except (RunError, ConfigError) as err:
+        fail(err)
+    begin_run(args, folder)
+    print(f"run folder {folder}")
+    train_s = train(args, model, folder)
+    model_path = folder / "model.zip"
     atomic_save_model(model, model_path)
     if model.get_vec_normalize_env() is not None:
         atomic_save_normalization(model.get_vec_normalize_env(), model_path)
-    save_options(model_path, env_options(args))
+    save_options(model_path, env_options(args), role="attacker")
     rep = report(args, model_path)
     rep.update(train_seconds=train_s, total_seconds=time.perf_counter() - start,
                total_timesteps=int(model.num_timesteps), args=dataclasses.asdict(args))
-    atomic_write_json(out / "report.json", rep)
+    atomic_write_json(folder / "report.json", rep)
     text = report_markdown(rep, args, train_s)
-    atomic_write_bytes(out / "report.md", text.encode())
+    atomic_write_bytes(folder / "report.md", text.encode())
     print(text)
-    print(f"wrote {model_path}, {out / 'report.json'}, {out / 'report.md'} "
+    print(f"wrote {model_path}, {folder / 'report.json'}, {folder / 'report.md'} "
           f"({time.perf_counter() - start:.0f} s)")
     return 0
 

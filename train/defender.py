@@ -2,13 +2,21 @@
 
     python train/defender.py                       # defaults: configs/train/defender.yaml
     python train/defender.py --rounds 3 --defender-steps 100000
-    python train/defender.py --resume              # continue after the last finished round
+    python train/defender.py --resume              # continue the latest run after its last round
+    python train/defender.py --resume --rounds 4   # ... and extend it to 4 rounds
 
 Each round has two phases (Pinto et al. 2017, robust adversarial RL): the defender (SB3 PPO over
 sigma_1..3, or per node) trains against the scripted attacks of ``configs/attacks`` and, from
 the second round on, the learned attacker, each env drawing its opponent per episode; then the
-attacker trains against the frozen defender. After every round both models and ``state.json``
-are written atomically under ``--out``; ``--resume`` continues after the last finished round.
+attacker trains against the frozen defender.
+
+Every run writes its own folder ``<out>/<run name>/`` (default name
+``<env>__seed<seed>__<UTC time>``, or ``--run-name``; ``<out>/latest.json`` names the newest):
+``args.json`` first, after every round ``rounds/round_<r>/`` (both models, atomically) and
+``state.json``, at the end ``defender.zip``, ``attacker.zip`` and the report. ``--resume``
+continues after the newest round whose two models load (a torn one is skipped, and said so),
+with the arguments in the run's ``args.json``; of the flags given with it only those in
+``MAY_CHANGE`` may differ from the run's (a larger ``--rounds`` extends it).
 
 The report (``report.json``, ``report.md``) sets the tuned defender beside the paper's fixed
 sigma on held-out seeds, against no attack, every scripted attack and the final learned
@@ -18,7 +26,7 @@ attacker: the defender's episodic reward, the damage and the alarm rate.
 from __future__ import annotations
 
 import dataclasses
-import json
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -34,23 +42,40 @@ from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
 
 from agents import SB3Policy, ScriptedAttackPolicy  # noqa: E402
+from rhpc_env.config import ConfigError  # noqa: E402
 from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.envs.opponent import OpponentVecEnv  # noqa: E402
-from rhpc_env.envs.registration import GYM_IDS  # noqa: E402
 from rhpc_env.evaluation import Matchup, evaluate, save_options, summarise  # noqa: E402
 from rhpc_env.training import (  # noqa: E402
+    SEED,
     ProgressBar,
+    Range,
+    RunError,
+    announce_compile,
     atomic_save_model,
     atomic_write_bytes,
     atomic_write_json,
+    begin_run,
+    check_layers,
+    check_ranges,
+    check_rollout,
+    default_run_name,
+    env_mode,
+    explicit_flags,
+    fail,
+    load_newest,
+    make_env_options,
+    note_unreadable,
+    open_run,
     parse_args,
 )
 
 
 @dataclass(frozen=True)
 class Args:
-    """The run's arguments (defaults in configs/train/defender.yaml)."""
+    """The run's arguments (defaults in configs/train/defender.yaml, allowed values in
+    :data:`RULES` and :func:`validate`)."""
 
     env: str = "RHPC-Islanded-Defender-v0"
     rounds: int = 2
@@ -70,41 +95,109 @@ class Args:
     eval_seed_start: int = 300_000
     threads: int = 2
     out: str = "runs/defender"
+    run_name: str | None = None
     resume: bool = False
+    overwrite: bool = False
+
+
+RULES = {
+    "rounds": Range(1),
+    "defender_steps": Range(1),
+    "attacker_steps": Range(1),
+    "num_envs": Range(1),
+    "n_steps": Range(1),
+    "n_epochs": Range(1),
+    "learning_rate": Range(0, 1, lo_open=True),
+    "gamma": Range(0, 1, lo_open=True),
+    "seed": SEED,
+    "eval_seeds": Range(1),
+    "eval_seed_start": SEED,
+    "threads": Range(1),
+}
+"""Allowed ranges of the numeric arguments (sigma_max is EnvOptions' own rule)."""
+
+MAY_CHANGE = ("rounds", "eval_seeds", "eval_seed_start", "threads")
+"""What ``--resume`` may change: the number of rounds, evaluation, threads."""
+
+ROUND = re.compile(r"^round_(\d+)$")
+
+
+def validate(args: Args) -> None:
+    """A :class:`ConfigError` naming the first argument outside its allowed values."""
+    check_ranges(args, RULES)
+    check_layers("net_arch", args.net_arch)
+    check_rollout(args.n_steps, args.num_envs, args.batch_size)
+    env_mode(args.env, "Defender")
+    env_options(args)
 
 
 def scenario(args: Args) -> str:
-    if args.env not in GYM_IDS or GYM_IDS[args.env][1] != "Defender":
-        views = [k for k, (_, view) in GYM_IDS.items() if view == "Defender"]
-        raise SystemExit(f"--env must be a defender view, one of {views}; got {args.env!r}")
-    return GYM_IDS[args.env][0]
+    return env_mode(args.env, "Defender")
 
 
 def env_options(args: Args) -> EnvOptions:
-    return EnvOptions(sigma_per_node=args.sigma_per_node, sigma_max=args.sigma_max)
+    return make_env_options(sigma_per_node=args.sigma_per_node, sigma_max=args.sigma_max)
 
 
-def new_model(args: Args, env: VecMonitor, out: Path, seed: int) -> PPO:
+def new_model(args: Args, env: VecMonitor, folder: Path, seed: int) -> PPO:
     return PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=args.batch_size,
                n_epochs=args.n_epochs, learning_rate=args.learning_rate, gamma=args.gamma,
                seed=seed, device="cpu", policy_kwargs={"net_arch": list(args.net_arch)},
-               tensorboard_log=str(out / "tb"), verbose=0)
+               tensorboard_log=str(folder / "tb"), verbose=0)
 
 
 def phase(args: Args, model: PPO | None, role: str, opponents: list, steps: int, seed: int,
-          out: Path, label: str) -> PPO:
+          folder: Path, label: str) -> PPO:
     """Train ``role`` for ``steps`` env steps against ``opponents`` (factories core -> policy)."""
     env = OpponentVecEnv(args.num_envs, scenario(args), role, opponents, env_options(args),
                          factories=True)
     env.seed(seed)
     env = VecMonitor(env)
     if model is None:
-        model = new_model(args, env, out, seed)
+        model = new_model(args, env, folder, seed)
     else:
         model.set_env(env)
     model.learn(total_timesteps=steps, reset_num_timesteps=False, tb_log_name=role,
-                callback=ProgressBar(model.num_timesteps + steps, label))
+                callback=ProgressBar(label))
     return model
+
+
+def rounds(folder: Path) -> list[Path]:
+    """The run's round folders, newest first."""
+    found = [p for p in (folder / "rounds").glob("round_*") if ROUND.match(p.name)]
+    return sorted(found, key=lambda p: int(ROUND.match(p.name)[1]), reverse=True)
+
+
+def save_round(args: Args, folder: Path, r: int, defender: PPO, attacker: PPO) -> None:
+    """Both models of round ``r`` (1-based) under ``rounds/round_<r>/``, then ``state.json``."""
+    path = folder / "rounds" / f"round_{r:03d}"
+    save_models(args, path, defender, attacker)
+    atomic_write_json(folder / "state.json", {
+        "rounds_done": r, "round": f"rounds/{path.name}",
+        "defender_steps": int(defender.num_timesteps),
+        "attacker_steps": int(attacker.num_timesteps)})
+
+
+def save_models(args: Args, folder: Path, defender: PPO, attacker: PPO) -> None:
+    """``defender.zip`` and ``attacker.zip`` with their env options, atomically."""
+    for name, model in (("defender", defender), ("attacker", attacker)):
+        atomic_save_model(model, folder / f"{name}.zip")
+        save_options(folder / f"{name}.zip", env_options(args), role=name)
+
+
+def resumed_models(folder: Path) -> tuple[int, PPO, PPO]:
+    """(rounds done, defender, attacker) of the newest round whose two models load."""
+    note_unreadable(folder / "state.json")
+
+    def load(path: Path) -> tuple[int, PPO, PPO]:
+        models = [PPO.load(path / f"{name}.zip", device="cpu", tensorboard_log=str(folder / "tb"))
+                  for name in ("defender", "attacker")]
+        return int(ROUND.match(path.name)[1]), *models
+
+    (done, defender, attacker), _ = load_newest(rounds(folder), load,
+                                                f"finished round in {folder / 'rounds'}")
+    print(f"resuming after round {done}")
+    return done, defender, attacker
 
 
 def frozen(model: PPO) -> object:
@@ -118,10 +211,10 @@ def scripted_opponents() -> list:
     return [lambda core, name=name: ScriptedAttackPolicy(core, name) for name in list_attacks()]
 
 
-def report(args: Args, defender_path: Path, attacker_path: Path | None) -> dict:
+def report(args: Args, defender_path: Path, attacker_path: Path) -> dict:
     seeds = list(range(args.eval_seed_start, args.eval_seed_start + args.eval_seeds))
     mode = scenario(args)
-    attackers = ["none", *list_attacks()] + (["learned"] if attacker_path else [])
+    attackers = ["none", *list_attacks(), "learned"]
     rows: dict[str, dict[str, dict]] = {"paper sigma": {}, "RL-tuned": {}}
     opts = env_options(args)
     for attacker in attackers:
@@ -136,7 +229,7 @@ def report(args: Args, defender_path: Path, attacker_path: Path | None) -> dict:
 def report_markdown(rep: dict, seconds: float, args: Args) -> str:
     attackers = list(rep["defenders"]["paper sigma"])
     lines = [f"# RL-tuned defender on {rep['env']}", "",
-             f"{args.rounds} RARL rounds ({args.defender_steps} defender + {args.attacker_steps} "
+             f"{rep['rounds']} RARL rounds ({args.defender_steps} defender + {args.attacker_steps} "
              f"attacker env steps each), {seconds:.0f} s. Evaluation: {len(rep['seeds'])} "
              f"held-out seeds ({rep['seeds'][0]}..{rep['seeds'][-1]}).", "",
              "| attacker | paper sigma: reward | RL-tuned: reward | paper: damage | tuned: damage "
@@ -156,44 +249,39 @@ def report_markdown(rep: dict, seconds: float, args: Args) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(Args, "defender", argv, description=__doc__)
-    scenario(args)
-    torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    state_path = out / "state.json"
-    d_path, a_path = out / "defender.zip", out / "attacker.zip"
     start = time.perf_counter()
-    done_rounds = 0
-    defender = attacker = None
-    if args.resume and state_path.is_file():
-        done_rounds = json.loads(state_path.read_text())["rounds_done"]
-        defender = PPO.load(d_path, device="cpu", tensorboard_log=str(out / "tb"))
-        attacker = PPO.load(a_path, device="cpu", tensorboard_log=str(out / "tb"))
-        print(f"resuming after round {done_rounds}")
-    for r in range(done_rounds, args.rounds):
+    try:
+        args, folder = open_run(args, explicit_flags(Args, argv),
+                                default_run_name(args.env, args.seed), MAY_CHANGE)
+        validate(args)
+        done, defender, attacker = resumed_models(folder) if args.resume else (0, None, None)
+    except (RunError, ConfigError) as err:
+        fail(err)
+    torch.set_num_threads(args.threads)
+    begin_run(args, folder)
+    print(f"run folder {folder}")
+    announce_compile()
+    for r in range(done, args.rounds):
         seed = args.seed + 1000 * r
         opponents = scripted_opponents()
         if attacker is not None:
             opponents.append(frozen(attacker))
         defender = phase(args, defender, "defender", opponents, args.defender_steps, seed,
-                         out, f"round {r + 1} defender")
+                         folder, f"round {r + 1} defender")
         attacker = phase(args, attacker, "attacker", [frozen(defender)], args.attacker_steps,
-                         seed + 500, out, f"round {r + 1} attacker")
-        atomic_save_model(defender, d_path)
-        atomic_save_model(attacker, a_path)
-        save_options(d_path, env_options(args))
-        save_options(a_path, env_options(args))
-        atomic_write_json(state_path, {"rounds_done": r + 1,
-                                       "defender_steps": int(defender.num_timesteps),
-                                       "attacker_steps": int(attacker.num_timesteps)})
+                         seed + 500, folder, f"round {r + 1} attacker")
+        save_round(args, folder, r + 1, defender, attacker)
     train_s = time.perf_counter() - start
-    rep = report(args, d_path, a_path if a_path.is_file() else None)
-    rep.update(train_seconds=train_s, args=dataclasses.asdict(args))
-    atomic_write_json(out / "report.json", rep)
+    save_models(args, folder, defender, attacker)
+    d_path, a_path = folder / "defender.zip", folder / "attacker.zip"
+    rep = report(args, d_path, a_path)
+    rep.update(rounds=max(done, args.rounds), train_seconds=train_s, args=dataclasses.asdict(args))
+    atomic_write_json(folder / "report.json", rep)
     text = report_markdown(rep, train_s, args)
-    atomic_write_bytes(out / "report.md", text.encode())
+    atomic_write_bytes(folder / "report.md", text.encode())
     print(text)
-    print(f"wrote {d_path}, {a_path}, {out / 'report.md'} ({time.perf_counter() - start:.0f} s)")
+    print(f"wrote {d_path}, {a_path}, {folder / 'report.md'} "
+          f"({time.perf_counter() - start:.0f} s)")
     return 0
 
 

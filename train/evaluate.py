@@ -1,8 +1,8 @@
 """The robustness matrix: every defender against every attacker, in both modes.
 
     python train/evaluate.py                                   # configs/train/evaluate.yaml
-    python train/evaluate.py --attacker-models '{"ppo": "runs/adversary/model.zip"}'
-    python train/evaluate.py --defender-models '{"tuned": "runs/defender/defender.zip"}'
+    python train/evaluate.py --attacker-models '{"ppo": "runs/adversary"}'
+    python train/evaluate.py --defender-models '{"tuned": "runs/defender/NAME/defender.zip"}'
 
 Defenders: RHPC with the paper's sigma, RHPC RL-tuned (when a model is given), RHPC without
 attention, traditional, W-MSR, median. Attackers: none, each scripted attack of configs/attacks
@@ -11,11 +11,17 @@ held-out seeds on the batched env (``rhpc_env.evaluation.evaluate``): the defend
 reward (mean and standard deviation), the damage against the attack-free twin and the alarm
 rate. Writes ``matrix.md``, ``matrix.csv`` and ``matrix.png`` (a heatmap of the defender's mean
 episodic reward) under ``--out``, atomically.
+
+A model is an SB3 ``.zip``, a run folder of ``train/adversary.py`` or ``train/defender.py`` (its
+``model.zip``, ``attacker.zip`` or ``defender.zip``) or the root of run folders (the run its
+``latest.json`` names). Every argument is checked (:func:`validate`, :func:`resolve_models`)
+before the first cell runs.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import sys
 import time
@@ -32,9 +38,28 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
-from rhpc_env.envs.core import EnvOptions  # noqa: E402
-from rhpc_env.evaluation import Matchup, evaluate, summarise  # noqa: E402
-from rhpc_env.training import atomic_write_bytes, parse_args  # noqa: E402
+from rhpc_env.config import ConfigError  # noqa: E402
+from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
+from rhpc_env.evaluation import (  # noqa: E402
+    DEFENDERS,
+    Matchup,
+    evaluate,
+    saved_options,
+    summarise,
+)
+from rhpc_env.training import (  # noqa: E402
+    SEED,
+    Range,
+    RunError,
+    atomic_write_bytes,
+    check_choices,
+    check_ranges,
+    fail,
+    flag,
+    latest_run,
+    make_env_options,
+    parse_args,
+)
 
 COLUMNS = ["mode", "defender", "attacker", "defender_return_mean", "defender_return_std",
            "damage_mean", "damage_std", "alarm_rate_mean", "alarm_rate_std", "collapsed_mean"]
@@ -56,6 +81,60 @@ class Args:
     out: str = "results/evaluate"
     phi_max: float = 1.0
     rate_form: bool = False
+
+
+RULES = {"seeds": Range(1), "seed_start": SEED}
+"""Allowed ranges of the numeric arguments (episode_steps and phi_max: EnvOptions' rules)."""
+
+MODEL_FILES = {"attacker_models": ("model.zip", "attacker.zip"),
+               "defender_models": ("defender.zip",)}
+"""The model a run folder holds for each role."""
+
+
+def validate(args: Args) -> None:
+    """A :class:`ConfigError` naming the first argument outside its allowed values."""
+    check_ranges(args, RULES)
+    check_choices("modes", args.modes, ("islanded", "grid_connected"))
+    check_choices("defenders", args.defenders, DEFENDERS)
+    check_choices("attackers", args.attackers, ("none", *list_attacks()))
+    make_env_options(phi_max=args.phi_max, rate_form=args.rate_form,
+                     episode_steps=args.episode_steps)
+    if not args.out or Path(args.out).is_file():
+        raise ConfigError(f"--out must be a folder, got {args.out!r}")
+
+
+def resolve_models(args: Args) -> Args:
+    """``args`` with every model given as a path to its ``.zip`` (a run folder or a root of run
+    folders resolved); a :class:`ConfigError` for a missing model or one of the other role."""
+    resolved = {}
+    for name, files in MODEL_FILES.items():
+        role = name.split("_")[0]
+        paths = {}
+        for label, given in getattr(args, name).items():
+            try:
+                path = model_file(Path(given), files)
+            except RunError as err:
+                raise ConfigError(f"{flag(name)}: {label!r}: {err}") from None
+            if path is None:
+                raise ConfigError(f"{flag(name)}: {label!r}: no model at {given!r} (an SB3 .zip, "
+                                  f"a run folder with {' or '.join(files)}, or their root)")
+            trained_as = saved_options(path).get("role")
+            if trained_as not in (None, role):
+                raise ConfigError(f"{flag(name)}: {label!r}: {path} is a trained {trained_as} "
+                                  f"model, not {'an' if role == 'attacker' else 'a'} {role}")
+            paths[label] = str(path)
+        resolved[name] = paths
+    return dataclasses.replace(args, **resolved)
+
+
+def model_file(path: Path, files: tuple[str, ...]) -> Path | None:
+    """The model ``path`` names: itself, the first of ``files`` in it (a run folder) or in the
+    run ``latest.json`` names (a root of run folders)."""
+    if path.is_file():
+        return path
+    if path.is_dir() and not (path / "args.json").is_file():
+        path = path / latest_run(path)
+    return next((path / f for f in files if (path / f).is_file()), None)
 
 
 def cells(args: Args) -> list[Matchup]:
@@ -82,7 +161,7 @@ def label(m: Matchup, args: Args) -> tuple[str, str]:
 
 def run_matrix(args: Args) -> list[dict]:
     seeds = list(range(args.seed_start, args.seed_start + args.seeds))
-    opts = EnvOptions(phi_max=args.phi_max, rate_form=args.rate_form)
+    opts = make_env_options(phi_max=args.phi_max, rate_form=args.rate_form)
     rows = []
     for m in cells(args):
         start = time.perf_counter()
@@ -149,7 +228,11 @@ def heatmap(rows: list[dict], args: Args) -> bytes:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(Args, "evaluate", argv, description=__doc__)
+    args = parse_args(Args, "evaluate", argv, description=__doc__, validate=validate)
+    try:
+        args = resolve_models(args)
+    except ConfigError as err:
+        fail(err)
     start = time.perf_counter()
     rows = run_matrix(args)
     out = Path(args.out)

@@ -163,6 +163,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--predictor", choices=["hold", "lstm"], default=None,
                         help="packet-loss predictor (default: the config's)")
     args = parser.parse_args(argv)
+    if args.seeds < 1:
+        parser.error(f"--seeds must be >= 1, got {args.seeds}")
+    if args.out.is_file():
+        parser.error(f"--out must be a folder, got the file {str(args.out)!r}")
     warnings.filterwarnings("ignore", message=".*numba.*")
     start = time.perf_counter()
     seeds = list(range(args.seeds))

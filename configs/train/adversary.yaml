@@ -16,8 +16,10 @@ checkpoint_every: 50000        # env steps between atomic checkpoints
 eval_seeds: 16                 # held-out episodes per attacker in the final report
 eval_seed_start: 100000        # held-out seeds: eval_seed_start .. + eval_seeds - 1
 threads: 2                     # torch threads
-out: runs/adversary            # model, checkpoints, tensorboard logs, report
-resume: false                  # continue from out/checkpoints/latest.json
+out: runs/adversary            # root of the run folders; out/latest.json names the newest
+run_name: null                 # the run's folder under out (null: <env>__seed<seed>__<UTC time>)
+resume: false                  # continue the run out/latest.json (or run_name) names
+overwrite: false               # with run_name: replace that run's folder
 # env options (rhpc_env.envs.core.EnvOptions)
 phi_max: 0.02                  # injection scale (x units); with rate_form the increment per step
 rate_form: true

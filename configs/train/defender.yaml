@@ -17,5 +17,7 @@ sigma_max: 10.0
 eval_seeds: 8
 eval_seed_start: 300000          # held-out seeds
 threads: 2
-out: runs/defender
-resume: false                    # continue after the last finished round
+out: runs/defender               # root of the run folders; out/latest.json names the newest
+run_name: null                   # the run's folder under out (null: <env>__seed<seed>__<UTC time>)
+resume: false                    # continue the latest (or run_name's) run after its last round
+overwrite: false                 # with run_name: replace that run's folder
