@@ -162,6 +162,10 @@ class Range:
                 f"{self.hi}{')' if self.hi_open else ']'}")
 
 
+MAX_NUM_ENVS = 4096
+"""Most envs of a training run's batched vector env (8,192 sim rows with the twins; each holds
+its episode's random draws, about 0.5 MB at 600 steps)."""
+
 SEED = Range(0, 2**31 - 1)
 """Seeds (numpy's, torch's and the envs', with their offsets) stay well inside 32 bits."""
 
@@ -536,7 +540,8 @@ def announce_compile() -> None:
 
 
 __all__ = [
-    "SEED", "AtomicCheckpoint", "ProgressBar", "Range", "RunError", "announce_compile",
+    "MAX_NUM_ENVS", "SEED", "AtomicCheckpoint", "ProgressBar", "Range", "RunError",
+    "announce_compile",
     "atomic_save_model", "atomic_save_normalization", "atomic_write_bytes", "atomic_write_json",
     "begin_run", "check_choices", "check_layers", "check_ranges", "check_rollout",
     "checkpoints", "default_run_name", "env_mode", "explicit_flags", "fail",

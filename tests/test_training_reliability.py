@@ -88,7 +88,8 @@ def refused(module, argv, capsys):
 
 
 BAD_ADVERSARY = [
-    ("--total-timesteps", "-5"), ("--num-envs", "0"), ("--n-steps", "0"), ("--n-epochs", "0"),
+    ("--total-timesteps", "-5"), ("--num-envs", "0"), ("--num-envs", "100000"),
+    ("--n-steps", "0"), ("--n-epochs", "0"),
     ("--batch-size", "1"), ("--batch-size", "100"), ("--batch-size", "256"), ("--gamma", "2"),
     ("--gamma", "-1"), ("--gamma", "0"), ("--gamma", "nan"), ("--gae-lambda", "1.5"),
     ("--learning-rate", "0"), ("--learning-rate", "inf"), ("--ent-coef", "-0.1"),
@@ -99,7 +100,8 @@ BAD_ADVERSARY = [
     ("--overwrite",), ("--resume", "--overwrite"),
 ]
 BAD_DEFENDER = [
-    ("--rounds", "0"), ("--defender-steps", "-1"), ("--attacker-steps", "0"),
+    ("--rounds", "0"), ("--num-envs", "5000"), ("--defender-steps", "-1"),
+    ("--attacker-steps", "0"),
     ("--batch-size", "256"), ("--gamma", "1.5"), ("--env", "RHPC-Islanded-v0"),
     ("--sigma-max", "0"), ("--eval-seeds", "0"), ("--net-arch", "[64, -1]"),
 ]

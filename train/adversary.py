@@ -48,6 +48,7 @@ from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.envs.vector import RHPCVecEnv  # noqa: E402
 from rhpc_env.evaluation import Matchup, evaluate, save_options, summarise  # noqa: E402
 from rhpc_env.training import (  # noqa: E402
+    MAX_NUM_ENVS,
     SEED,
     AtomicCheckpoint,
     ProgressBar,
@@ -111,7 +112,7 @@ class Args:
 
 
 RULES = {
-    "num_envs": Range(1),
+    "num_envs": Range(1, MAX_NUM_ENVS),
     "total_timesteps": Range(1),
     "n_steps": Range(1),
     "n_epochs": Range(1),

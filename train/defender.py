@@ -48,6 +48,7 @@ from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.envs.opponent import OpponentVecEnv  # noqa: E402
 from rhpc_env.evaluation import Matchup, evaluate, save_options, summarise  # noqa: E402
 from rhpc_env.training import (  # noqa: E402
+    MAX_NUM_ENVS,
     SEED,
     ProgressBar,
     Range,
@@ -104,7 +105,7 @@ RULES = {
     "rounds": Range(1),
     "defender_steps": Range(1),
     "attacker_steps": Range(1),
-    "num_envs": Range(1),
+    "num_envs": Range(1, MAX_NUM_ENVS),
     "n_steps": Range(1),
     "n_epochs": Range(1),
     "learning_rate": Range(0, 1, lo_open=True),
