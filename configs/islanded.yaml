@@ -39,5 +39,6 @@ dynamics:
   tau_f_s: 0.05
   tau_gfl_s: 0.1
   x_c_pu: 0.05
-  substeps: 10
+  substeps: 1
+  scheme: rk4
   current_limit_pu: null

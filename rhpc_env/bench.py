@@ -30,7 +30,8 @@ cProfile shares) and, with ``--json``, ``steps_per_s_single``,
 ``speedup_vs_pandapower_step``, ``env_steps_per_s_vec256``. ``--physics dynamic`` runs the
 scenario's RMS model instead of the power flow (``physics: dynamic``; the breakdown's "power
 flow" is then the dynamics step, and the pandapower baseline, a power-flow one, is skipped:
-null). ``core --physics`` likewise.
+null). ``core --physics`` likewise. ``--substeps N`` and ``--scheme heun|rk4`` (env and core)
+override the scenario's ``dynamics`` section, to time other integrator settings.
 """
 
 from __future__ import annotations
@@ -235,11 +236,21 @@ def _time_core(params: sim.SimParams, batch: int, steps: int, warmup: int = 10) 
     return float(np.median(seconds))
 
 
-def bench_core(repeats: int = 3, physics: str = "quasi_static") -> dict:
+def _scenario(physics: str, dynamics: dict | None = None) -> ScenarioConfig:
+    """The islanded scenario under ``physics``, its ``dynamics`` section updated by
+    ``dynamics`` (e.g. ``{"substeps": 1}``; None: as configured)."""
+    cfg = load_config("islanded").replace(physics=physics)
+    if dynamics:
+        cfg = cfg.replace(dynamics=dataclasses.replace(cfg.dynamics, **dynamics))
+    return cfg
+
+
+def bench_core(repeats: int = 3, physics: str = "quasi_static",
+               dynamics: dict | None = None) -> dict:
     """Core-step microseconds at every batch of ``CORE_BATCHES``, hold and LSTM (best of the
     ``repeats`` medians: the machine may be shared)."""
-    cfg = load_config("islanded")
-    cfg = cfg.replace(physics=physics,
+    cfg = _scenario(physics, dynamics)
+    cfg = cfg.replace(
                       fdi=dataclasses.replace(cfg.fdi, attack="exponential", start_s=0.0))
     out = {}
     for pred in ("hold", "lstm"):
@@ -335,7 +346,7 @@ def _runpp_solver(cfg: ScenarioConfig) -> Callable:
 
 
 def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
-              seed: int = 0, physics: str = "quasi_static") -> dict:
+              seed: int = 0, physics: str = "quasi_static", dynamics: dict | None = None) -> dict:
     """Single-env steps/s (PettingZoo parallel API, both agents, twin, LSTM, detectors), the
     same step with ``pp.runpp`` per power flow (quasi-static only), and env-steps/s of the
     vector env at B = 256."""
@@ -345,7 +356,7 @@ def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
     from rhpc_env import sim
 
     rng = np.random.default_rng(seed)
-    scenario = load_config("islanded").replace(physics=physics)
+    scenario = _scenario(physics, dynamics)
     env = rhpc_env.parallel_env(scenario)
     _parallel_rollout(env, 200, rng)  # warm-up: compiled kernels, caches
     single_s = min(_parallel_rollout(env, steps // REPEATS, rng) for _ in range(REPEATS))
@@ -374,6 +385,7 @@ def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
     vec.close()
     return {
         "physics": physics,
+        "dynamics": dataclasses.asdict(scenario.dynamics) if physics == "dynamic" else None,
         "steps_per_s_single": 1.0 / single_s,
         "speedup_vs_pandapower_step": None if baseline_s is None else baseline_s / single_s,
         "env_steps_per_s_vec256": 256 / vec_s,
@@ -397,6 +409,13 @@ def _print_env(r: dict) -> None:
         f"{k} {v:.0%}" for k, v in r["breakdown"].items()))
 
 
+def _dynamics_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--substeps", type=int, default=None,
+                        help="override dynamics.substeps (physics: dynamic)")
+    parser.add_argument("--scheme", choices=("heun", "rk4"), default=None,
+                        help="override dynamics.scheme (physics: dynamic)")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m rhpc_env.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -409,12 +428,16 @@ def main(argv: list[str] | None = None) -> None:
     core.add_argument("--repeats", type=int, default=3, help="best of this many medians")
     core.add_argument("--json", action="store_true", help="print one JSON object")
     core.add_argument("--physics", choices=PHYSICS, default="quasi_static")
+    _dynamics_options(core)
     env = sub.add_parser("env", help="the full env step against a pandapower-per-step step")
     env.add_argument("--steps", type=int, default=3000, help="timed single-env steps")
     env.add_argument("--seed", type=int, default=0)
     env.add_argument("--json", action="store_true", help="print one JSON object")
     env.add_argument("--physics", choices=PHYSICS, default="quasi_static")
+    _dynamics_options(env)
     args = parser.parse_args(argv)
+    overrides = {k: getattr(args, k) for k in ("substeps", "scheme")
+                 if getattr(args, k, None) is not None}
     warnings.filterwarnings("ignore", message=".*numba.*")
     threadpool_limits(1)  # one core, as the targets are stated; no BLAS thread contention
     if args.which == "powerflow":
@@ -424,13 +447,13 @@ def main(argv: list[str] | None = None) -> None:
         else:
             _print_powerflow(summary, args.points)
     elif args.which == "core":
-        rows = bench_core(args.repeats, args.physics)
+        rows = bench_core(args.repeats, args.physics, overrides)
         if args.json:
             print(json.dumps(rows))
         else:
             _print_core(rows)
     else:
-        result = bench_env(args.steps, seed=args.seed, physics=args.physics)
+        result = bench_env(args.steps, seed=args.seed, physics=args.physics, dynamics=overrides)
         if args.json:
             print(json.dumps(result))
         else:

@@ -253,17 +253,28 @@ class DynamicsParams:
             output filter plus coupling transformer; DESIGN.md 2b's estimate of the swing mode
             (near 5 Hz, damping ratio near 0.3, with m_p = 0.5 Hz/MW and tau_f = 0.05 s) is for
             this value (measured: 4.9 Hz, 0.30).
-        substeps: sub-steps per secondary step, [1, 1000]; 10 gives h = 1 ms at dt = 10 ms.
-            h = dt / substeps must be <= 0.1 tau_f and <= 0.1 tau_gfl (:meth:`check_step`).
+        substeps: sub-steps per secondary step, [1, 1000]. Default 1: h = dt = 10 ms with
+            ``rk4``, whose 2 s load-step trajectory is then within 2.6e-6 (MW, MVAr, pu, rad, Hz;
+            1.2e-4 of the peak deviation) of h = 0.1 ms, inside the 1e-3 of the peak chosen as
+            the tolerance (Heun needs substeps 5 for 8.6e-4; table in rhpc_env.grid.dynamics).
+            h = dt / substeps must be <= H_BOUND[scheme] times tau_f and tau_gfl
+            (:meth:`check_step`).
         current_limit_pu: optional cap on a GFM's |I| as a multiple of its rated current,
             (0, 10]; None (default): unlimited.
+        scheme: the explicit Runge-Kutta integrator of the sub-steps: ``rk4`` (default, the
+            classical fourth-order method, 4 network solves per sub-step) or ``heun``
+            (explicit trapezoid, order 2, 2 solves).
     """
 
     tau_f_s: float = 0.05
     tau_gfl_s: float = 0.1
     x_c_pu: float = 0.05
-    substeps: int = 10
+    substeps: int = 1
     current_limit_pu: float | None = None
+    scheme: Literal["heun", "rk4"] = "rk4"
+
+    H_BOUND = {"heun": 0.1, "rk4": 0.2}  # not a field (no annotation)
+    """The largest sub-step h per scheme, as a fraction of tau_f and tau_gfl (check_step)."""
 
     def __post_init__(self) -> None:
         for name in ("tau_f_s", "tau_gfl_s", "x_c_pu"):
@@ -274,15 +285,30 @@ class DynamicsParams:
                               f"got {self.substeps!r}")
         if self.current_limit_pu is not None:
             _check_range(self.current_limit_pu, "dynamics.current_limit_pu", 10.0)
+        if self.scheme not in ("heun", "rk4"):
+            raise ConfigError(f"dynamics.scheme: allowed values are 'heun', 'rk4', got "
+                              f"{self.scheme!r}")
 
     def check_step(self, dt_s: float) -> None:
-        """The sub-step h = dt / substeps must be <= 0.1 tau_f and <= 0.1 tau_gfl (else a
-        ConfigError naming ``dynamics.substeps``)."""
+        """The sub-step h = dt / substeps must be <= b tau_f and <= b tau_gfl, b =
+        ``H_BOUND[scheme]`` (else a ConfigError naming ``dynamics.substeps``).
+
+        Why: on the default feeder the Jacobian's eigenvalues are the Q-V loop -37 /s, the swing
+        -9.7 +- 31 j /s (4.9 Hz), the filters -1 / tau_f = -20 /s and the GFL lags -10 /s; the
+        fastest, |lambda| = 37 /s, is 1.85 / tau_f. b = 0.2 with rk4 gives |lambda h| <= 0.37,
+        7.5x inside RK4's stability boundary (2.78 on the real axis, 2.83 on the imaginary),
+        with a per-step relative error |lambda h|^5 / 120 = 6e-5 on that mode; b = 0.1 with
+        Heun gives |lambda h| <= 0.18 (its boundary: 2 real, and the imaginary axis only
+        marginally, so it needs the damping). Either keeps a GFL lag a convex combination of
+        its output and command (h <= tau_gfl), hence inside its limits."""
         h_s = dt_s / self.substeps
+        bound = self.H_BOUND[self.scheme]
         for name in ("tau_f_s", "tau_gfl_s"):
-            if h_s > 0.1 * getattr(self, name):
-                raise ConfigError(f"dynamics.substeps: h = dt / substeps = {h_s:g} s must be <= "
-                                  f"0.1 {name} = {0.1 * getattr(self, name):g} s; raise substeps")
+            if h_s > bound * getattr(self, name):
+                raise ConfigError(
+                    f"dynamics.substeps: h = dt / substeps = {h_s:g} s must be <= {bound:g} "
+                    f"{name} = {bound * getattr(self, name):g} s with scheme {self.scheme}; "
+                    f"raise substeps")
 
 
 def _check_range(value: object, path: str, upper: float) -> None:

@@ -26,8 +26,8 @@ so the model is built as usual and its ``n_q`` array replaced by zeros (``datacl
 on the frozen DynamicModel): exact, no tiny-droop approximation.
 
 The cases (islanded, every load constant power, a 0.2 MW step at t = 0.1 s, 2 s, h = 1 ms on both
-sides; ours Heun, ANDES implicit trapezoid; the initial P_set of each GFM is its equilibrium P_m, so
-both start at omega = 1):
+sides; ours classical RK4 (the default scheme), ANDES implicit trapezoid; the initial P_set of
+each GFM is its equilibrium P_m, so both start at omega = 1):
 
 * two GFMs on a 3-bus 12.66 kV line (0 - load - 2), unequal machines (1 MVA at 0.5 Hz/MW and
   0.5 MVA at 1.0 Hz/MW: M = 6 s and D = 120 on each one's own base, i.e. M S_n = 6 / 3 MW s and
@@ -307,13 +307,13 @@ def test_andes_defaults_are_constant_impedance(feeder33):
 
 def test_timing_against_andes(feeder33):
     """Wall time of the same 2 s run (0.2 MW step, h = 1 ms) on the feeder: ANDES's TDS.run alone
-    against ours, at dt = h = 1 ms (2000 calls) and at the default dt = 10 ms x 10 sub-steps
-    (200 calls, the same Heun steps). Printed for the benchmark (speedup_vs_andes)."""
+    against ours, at dt = h = 1 ms (2000 calls) and at the default dt = 10 ms (200 calls, one
+    RK4 step each). Printed for the benchmark (speedup_vs_andes)."""
     case = feeder33
     _ours(case, t_end=0.01)  # compiled
     ours_1 = min(_ours(case)[-1] for _ in range(3))
     cfg10 = dataclasses.replace(load_config("islanded"), dt_s=0.01)
-    model10 = dataclasses.replace(dyn.build_dynamics(cfg10, dyn.DynamicsParams(substeps=10),
+    model10 = dataclasses.replace(dyn.build_dynamics(cfg10, dyn.DynamicsParams(),
                                                      case.model.feeder),
                                   n_q=np.zeros(case.model.n_gfm))
     case10 = dataclasses.replace(case, model=model10)
@@ -323,6 +323,6 @@ def test_timing_against_andes(feeder33):
     total = time.perf_counter() - start
     print(f"\nANDES TDS.run {res.wall_s:.3f} s (build + power flow + run {total:.3f} s, "
           f"{len(res.t_s)} points); ours {ours_1 * 1e3:.1f} ms (dt = 1 ms), "
-          f"{ours_10 * 1e3:.1f} ms (dt = 10 ms, 10 sub-steps): speedup "
+          f"{ours_10 * 1e3:.1f} ms (dt = 10 ms, default scheme): speedup "
           f"{res.wall_s / ours_1:.0f}x / {res.wall_s / ours_10:.0f}x")
     assert ours_10 < res.wall_s

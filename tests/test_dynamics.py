@@ -77,6 +77,7 @@ def _run(model, state, loads, setpoints, n_steps):
     ("tau_f_s", 0.0), ("tau_f_s", float("nan")), ("tau_gfl_s", -0.1), ("tau_gfl_s", 2.0),
     ("x_c_pu", 0.0), ("x_c_pu", "0.05"), ("substeps", 0), ("substeps", 2.5),
     ("substeps", True), ("current_limit_pu", 0.0), ("current_limit_pu", float("inf")),
+    ("scheme", "euler"),
 ])
 def test_bad_params_name_the_field(field, value):
     with pytest.raises(ConfigError, match=f"dynamics.{field}"):
@@ -93,9 +94,13 @@ def test_params_are_the_config_section():
 
 
 def test_too_coarse_substep_names_substeps(case):
+    """h <= 0.1 tau_f with Heun (so not 10 ms), <= 0.2 tau_f with RK4 (10 ms, not 20 ms)."""
     cfg, feeder = case[0], case[1]
     with pytest.raises(ConfigError, match="dynamics.substeps"):
-        dyn.build_dynamics(cfg, dyn.DynamicsParams(substeps=1), feeder)
+        dyn.build_dynamics(cfg, dyn.DynamicsParams(substeps=1, scheme="heun"), feeder)
+    dyn.build_dynamics(cfg, dyn.DynamicsParams(substeps=1, scheme="rk4"), feeder)
+    with pytest.raises(ConfigError, match="dynamics.substeps"):
+        dyn.build_dynamics(cfg.replace(dt_s=0.02), dyn.DynamicsParams(substeps=1), feeder)
 
 
 # --------------------------------------------------------------------------------------------
@@ -246,9 +251,9 @@ def test_islanded_setpoint_change_shares_p_and_frequency_as_quasi_static():
 # Integration accuracy.
 
 
-def _step_trajectory(cfg, feeder, substeps, n_steps=200):
+def _step_trajectory(cfg, feeder, substeps, n_steps=200, scheme="rk4"):
     """States and outputs (one row per secondary step) after a 0.2 MW load step at t = 0."""
-    model = dyn.build_dynamics(cfg, dyn.DynamicsParams(substeps=substeps), feeder)
+    model = dyn.build_dynamics(cfg, dyn.DynamicsParams(substeps=substeps, scheme=scheme), feeder)
     plan = dispatch(cfg, feeder)
     setpoints = plan.p_dg_mw[None], plan.q_dg_mvar[None]
     state, _ = dyn.initialise(model, feeder.base_p_load_mw[None],
@@ -261,21 +266,53 @@ def _step_trajectory(cfg, feeder, substeps, n_steps=200):
     return np.array(rows)
 
 
-def test_halving_h_changes_a_load_step_trajectory_by_order_two(case):
-    """2 s after a 0.2 MW load step, h = 1 ms against 0.5 ms and 0.25 ms.
+@pytest.mark.parametrize(("scheme", "substeps", "ratio"), [
+    ("heun", (10, 20, 40), 4.0), ("rk4", (1, 2, 4), 16.0)])
+def test_halving_h_changes_a_load_step_trajectory_by_its_order(case, scheme, substeps, ratio):
+    """2 s after a 0.2 MW load step, h against h / 2 and h / 4 (Heun from 1 ms, RK4 from the
+    default 10 ms).
 
-    Heun is order 2, so the global error is C h^2 and |x_h - x_{h/2}| = 3/4 C h^2. A priori, on
-    the swing mode lambda = -sigma +- j omega (|lambda| ~ 30 /s, sigma ~ 10 /s) each step's
-    local error is |lambda|^3 h^3 / 6 times the mode's amplitude A, summed over its decay
-    (1 / (sigma h) steps): C h^2 ~ |lambda|^3 h^2 A / (6 sigma) = 9e-5 for A = 0.2 MW (the
-    whole step) at h = 1 ms. Tolerance 1e-4 (MW, MVAr, pu, rad, Hz); measured 1.2e-6 islanded,
-    3.5e-6 grid-connected. The ratio of successive differences must be 4 (order 2).
+    A method of order p has global error C h^p, so |x_h - x_{h/2}| = (1 - 2^-p) C h^p and
+    successive differences shrink by 2^p: 4 for Heun, 16 for RK4 (asserted to +-12 %). A
+    priori for Heun, on the swing mode lambda = -sigma +- j omega (|lambda| ~ 30 /s, sigma ~ 10
+    /s) each step's local error is |lambda|^3 h^3 / 6 times the mode's amplitude A, summed over
+    its decay (1 / (sigma h) steps): C h^2 ~ |lambda|^3 h^2 A / (6 sigma) = 9e-5 for A = 0.2 MW
+    (the whole step) at h = 1 ms. Tolerance 1e-4 (MW, MVAr, pu, rad, Hz) on the first
+    difference; measured Heun 1.2e-6 islanded, 3.5e-6 grid-connected, RK4 at 10 ms 8.6e-7 /
+    2.5e-6.
     """
     cfg, feeder = case[:2]
-    x10, x20, x40 = (_step_trajectory(cfg, feeder, n) for n in (10, 20, 40))
-    d1, d2 = np.abs(x10 - x20).max(), np.abs(x20 - x40).max()
+    x1, x2, x4 = (_step_trajectory(cfg, feeder, n, scheme=scheme) for n in substeps)
+    d1, d2 = np.abs(x1 - x2).max(), np.abs(x2 - x4).max()
     assert d1 <= 1e-4, f"h-halving difference {d1:.3g}"
-    assert 3.5 <= d1 / d2 <= 4.5, f"observed order ratio {d1 / d2:.3g}, expected 4"
+    assert 0.88 * ratio <= d1 / d2 <= 1.12 * ratio, f"observed order ratio {d1 / d2:.3g}"
+
+
+def test_default_step_against_a_fine_one(case):
+    """The default integrator (RK4, h = dt = 10 ms) against h = 0.1 ms (RK4, 100 sub-steps),
+    the 2 s load-step trajectory: within 1e-3 of each quantity's peak deviation (P, Q, |V|,
+    delta of the GFMs and the frequency, each the worst element) and 1e-5 absolute (MW, MVAr,
+    pu, rad, Hz). Measured: 9.2e-7 / 9.7e-5 of the peak (islanded), 2.6e-6 / 1.2e-4
+    (grid-connected)."""
+    cfg, feeder = case[:2]
+    assert (dyn.DynamicsParams().scheme, dyn.DynamicsParams().substeps) == ("rk4", 1)
+    fine = _step_trajectory(cfg, feeder, 100)
+    ours = _step_trajectory(cfg, feeder, 1)
+    model = dyn.build_dynamics(cfg, feeder=feeder)
+    plan = dispatch(cfg, feeder)
+    state, out = dyn.initialise(model, feeder.base_p_load_mw[None],
+                                feeder.base_q_load_mvar[None], plan.p_dg_mw[None],
+                                plan.q_dg_mvar[None])
+    start = np.concatenate([out.p_dg_mw[0], out.q_dg_mvar[0], out.vm_pu[0], state.delta_rad[0],
+                            out.freq_dev_hz])
+    n_dg, n_bus = cfg.n_dg, feeder.n_bus
+    groups = [slice(0, n_dg), slice(n_dg, 2 * n_dg), slice(2 * n_dg, 2 * n_dg + n_bus),
+              slice(2 * n_dg + n_bus, -1), slice(-1, None)]
+    err = np.abs(ours - fine)
+    assert err.max() <= 1e-5, f"max difference {err.max():.3g}"
+    for cols in groups:
+        peak = np.abs(fine[:, cols] - start[cols]).max()
+        assert err[:, cols].max() <= 1e-3 * peak + 1e-12, (cols, err[:, cols].max(), peak)
 
 
 def _reference_rhs(cfg, feeder, model, v_0, loads, setpoints):
@@ -336,10 +373,11 @@ def _reference_rhs(cfg, feeder, model, v_0, loads, setpoints):
 
 
 def test_agrees_with_solve_ivp(case):
-    """A 0.2 MW load step with a GFL command step (DG5 +0.1 MW, -0.1 MVAr), 1 s: our Heun run
-    (h = 1 ms) against scipy's DOP853 (rtol 1e-10, atol 1e-12) on the independently written
-    equations, every state and |V| at every 10 ms, to 1e-3 (measured 3.2e-6 grid-connected,
-    4.3e-6 islanded: the Heun error at h = 1 ms)."""
+    """A 0.2 MW load step with a GFL command step (DG5 +0.1 MW, -0.1 MVAr), 1 s: our run (the
+    default scheme and h) against scipy's DOP853 (rtol 1e-10, atol 1e-12) on the independently
+    written equations, every state and |V| at every 10 ms, to 1e-3 (measured with the default RK4 at
+    h = 10 ms: states 4.6e-9 grid-connected, 1.5e-8 islanded; |V| 1e-10 / 8e-10; Heun at
+    h = 1 ms gave 3.2e-6 / 4.3e-6)."""
     cfg, feeder, model, loads, (ps, qs) = case
     state, _ = dyn.initialise(model, *loads, ps, qs)
     ps, qs = ps.copy(), qs.copy()

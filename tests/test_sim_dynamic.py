@@ -202,8 +202,10 @@ def _packaged(mode):
     ({"dynamics": {"substeps": 0}}, "dynamics.substeps"),
     ({"dynamics": {"current_limit_pu": 20.0}}, "dynamics.current_limit_pu"),
     ({"dynamics": {"tau_filter": 0.1}}, "dynamics.tau_filter"),
-    ({"physics": "dynamic", "dynamics": {"substeps": 1}}, "dynamics.substeps"),
-    ({"physics": "dynamic", "dt_s": 0.1}, "dynamics.substeps"),
+    ({"physics": "dynamic", "dynamics": {"substeps": 1, "scheme": "heun"}},
+     "dynamics.substeps"),
+    ({"physics": "dynamic", "dt_s": 0.25}, "dynamics.substeps"),
+    ({"dynamics": {"scheme": "euler"}}, "dynamics.scheme"),
     ({"physics": "rms"}, "physics"),
 ])
 def test_config_errors_name_the_field(changes, field):

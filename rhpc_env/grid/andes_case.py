@@ -23,7 +23,7 @@ with (:func:`gencls_params`)
 te = P_e / S_n (GENCLS's air-gap power equals the terminal P_e with ra = 0), xd1 = X_c (pu on
 S_n) and GENCLS's constant EMF vf = |E|. On the default DGs (m_p = 0.5 Hz/MW, S_n = 1 MVA,
 tau_f = 0.05 s, f_n = 60 Hz): m_p,pu = 1/120, M = 6 s, D = 120. The map is exact, so the two models
-differ only by their integrators (ANDES: implicit trapezoid; ours: Heun), both of order 2.
+differ only by their integrators (ANDES: implicit trapezoid, order 2; ours: RK4 by default).
 
 The case (:func:`build_system`) is taken from our own model, not rebuilt from pandapower, so that
 both sides solve the same network: one ANDES ``Line`` per off-diagonal entry of the feeder's Ybus

@@ -1,7 +1,8 @@
 """Primary dynamics: an RMS (phasor) model of droop/VSM grid-forming and lagged grid-following DGs.
 
 ``../shared/DESIGN.md`` section 2b. B microgrids are integrated at once, ``substeps`` sub-steps of
-h = dt / substeps per secondary step, with the network algebraic at every sub-step. The simulator
+h = dt / substeps per secondary step (default 1: h = dt = 10 ms), with the network algebraic at
+every stage of every sub-step. The simulator
 (:mod:`rhpc_env.sim`) calls it under ``physics: dynamic``; its parameters are the config's
 ``dynamics`` section (:class:`rhpc_env.config.DynamicsParams`, re-exported here).
 
@@ -38,26 +39,50 @@ reported in that frame). The voltages of the unknown buses solve the Z-bus fixed
     V = Z (I_E + I_PCC + conj(S / V)),   Z = Y_aug^-1,   I_E = E / (j X_c) at the GFM buses,
 
 with I_PCC = -Y_aug[:, PCC] V_PCC (0 islanded) and S the constant-power injections, to
-``powerflow.tol_pu`` on the voltage update, warm-started from the last stage (the predictor stage
-from V(t) + (V(t) - V(t - h)), O(h^2) off). Z is applied through the LDL^T factors of Y_aug in a
-minimum-degree order, which on the radial feeder eliminates leaves first and has no fill-in:
-O(n) per iteration instead of a dense O(n^2) product. A capped GFM adds the correction current
-I (cap / |I| - 1) inside the same iteration, which then converges more slowly (about 20
-iterations instead of 3-5). A row whose fixed point fails (iteration cap, NaN) stops there and
-is flagged (``converged``); nothing raises.
+``powerflow.tol_pu`` on the voltage update (the intermediate Runge-Kutta stages to
+``STAGE_TOL_FACTOR`` = 100 times it: their error enters the state through h b_i f, and the floor
+this puts on the trajectory, ~5e-9, is 500x below the integration error at the default h),
+warm-started from the stages before it, extrapolated linearly in time (``_rk_table``). Z is
+applied through the LDL^T factors of Y_aug in a minimum-degree order, which on the radial
+feeder eliminates leaves first and has no fill-in: O(n) per iteration instead of a dense O(n^2)
+product (on a tree one entry per column, its parent's: the loops skip the column pointers).
+A capped GFM adds the correction current I (cap / |I| - 1) inside the same iteration, which
+then converges more slowly (about 20 iterations instead of 3-5). A row whose fixed point fails
+(iteration cap, NaN) stops there and is flagged (``converged``); nothing raises.
 Frequency reported: islanded the GFMs' centre of inertia, sum_i M_i Delta f_i / sum_i M_i =
 sum_i (P_set - P_m) / sum_i (1 / m_p); grid-connected 0 (the PCC's).
 
-Scheme: Heun's method (explicit trapezoidal Runge-Kutta, order 2) on the differential states,
-the network re-solved at each of its two stages; inputs (loads, setpoints, GFL commands) are
-held over the secondary step. The end of one sub-step is the first stage of the next, so a
-secondary step costs 2 substeps + 1 network solves. The fastest modes (the GFM swing near 5 Hz,
-|lambda| ~ 35 /s; the filters 1 / tau_f = 20 /s) give |lambda h| ~ 0.04 at h = 1 ms, deep inside
-the stable region; on a first-order lag Heun's update is a convex combination for h <= tau, so a
-GFL output stays within its limits. Measured on the default feeder (``tests/test_dynamics.py``):
-halving h changes a 2 s load-step trajectory by 1.2e-6 (islanded) / 3.5e-6 (grid-connected),
-each further halving by 4x less (order 2); scipy's DOP853 on the same equations agrees to 4e-6;
-the islanded relative swing of the two GFMs is 4.9 Hz with damping ratio 0.30.
+Scheme (``dynamics.scheme``): the classical fourth-order Runge-Kutta method (``rk4``, default)
+or Heun's (``heun``, explicit trapezoid, order 2) on the differential states, the network
+re-solved at every stage; inputs (loads, setpoints, GFL commands) are held over the secondary
+step. The end of one sub-step is the first stage of the next, so a secondary step costs
+4 substeps + 1 network solves with rk4 (2 substeps + 1 with Heun). The Jacobian's eigenvalues
+on the default feeder: the Q-V loop -37 /s, the GFM swing -9.7 +- 31 j /s (4.9 Hz), the filters
+-1 / tau_f = -20 /s, the GFL lags -10 /s; at the default h = dt = 10 ms (``substeps`` 1),
+|lambda h| <= 0.37, 7.5x inside RK4's stability region. On a first-order lag each stage and
+the update are convex combinations of output and command for h <= tau, so a GFL output stays
+within its limits. Error of the 2 s load-step trajectory (``tests/test_dynamics.py``: GFM P,
+Q, |V|, delta, frequency; max abs over MW, MVAr, pu, rad, Hz, and the worst quantity's share
+of its peak deviation) against RK4 at h = 0.1 ms, islanded / grid-connected:
+
+    ======  ========  =====  ===================  ===================  ======
+    scheme  substeps  h ms   islanded             grid-connected       solves
+    ======  ========  =====  ===================  ===================  ======
+    heun    10        1      1.6e-6 (1.7e-4)      4.6e-6 (2.1e-4)      21
+    heun    5         2      6.5e-6 (6.7e-4)      1.9e-5 (8.6e-4)      11
+    heun    2         5      4.1e-5 (4.2e-3)      1.2e-4 (5.4e-3)      5
+    heun    1         10     1.6e-4 (1.7e-2)      4.7e-4 (2.2e-2)      3
+    rk4     1         10     9.2e-7 (9.7e-5)      2.6e-6 (1.2e-4)      5
+    rk4     2         5      5.4e-8 (5.7e-6)      1.6e-7 (7.3e-6)      9
+    ======  ========  =====  ===================  ===================  ======
+
+(a 3-stage RK3 at 10 ms, 4 solves, gave 1.4e-5 / 3.9e-5, 1.5e-3 / 1.8e-3 of the peak: out).
+The tolerance chosen is 1e-3 of the peak deviation (and 1e-5 absolute): the default rk4 at
+10 ms meets it 8x over at a quarter of the solves of Heun at 1 ms, the former default.
+Halving h changes that trajectory by 8.7e-7 / 2.4e-6 (rk4 at 10 ms; Heun at 1 ms 1.2e-6 /
+3.5e-6), each further halving 16x less (4x for Heun): the orders; scipy's DOP853 on the same
+equations agrees to 1.5e-8 (1 s, states); the islanded relative swing of the two GFMs is
+4.9 Hz with damping ratio 0.30.
 
 Omitted: electromagnetic transients (inner voltage/current loops, LCL filter, PWM), line and load
 dynamics (loads are constant power), the GFL's PLL and any frequency/voltage dependence of
@@ -77,6 +102,34 @@ from rhpc_env.config import DynamicsParams, ScenarioConfig
 from rhpc_env.grid.powerflow import FeederModel, PowerFlowResult, build_feeder, solve
 
 TWO_PI = 2.0 * math.pi
+STAGE_TOL_FACTOR = 100.0
+"""The intermediate stages' network tolerance is this multiple of ``powerflow.tol_pu``."""
+
+SCHEMES = {  # explicit Runge-Kutta tableaux (a, b, c)
+    "heun": ([[0.0, 0.0], [1.0, 0.0]], [0.5, 0.5], [0.0, 1.0]),
+    "rk4": ([[0.0, 0.0, 0.0, 0.0], [0.5, 0.0, 0.0, 0.0], [0.0, 0.5, 0.0, 0.0],
+             [0.0, 0.0, 1.0, 0.0]], [1 / 6, 1 / 3, 1 / 3, 1 / 6], [0.0, 0.5, 0.5, 1.0]),
+}
+
+
+def _rk_table(scheme: str) -> np.ndarray:
+    """(S + 1, S + 3): row i (1 .. S - 1) the stage's a_ij, row S the weights b_j, each followed
+    by its warm start (j1, j2, w): V of stage j1 + w (V_j1 - V_j2), extrapolated in time from
+    two earlier solves (j2 = -1: the previous sub-step's start, at c = -1; -2: none)."""
+    a, b, c = SCHEMES[scheme]
+    n = len(b)
+    table = np.zeros((n + 1, n + 3))
+    table[:n, :n] = a
+    table[n, :n] = b
+    times = [*c, 1.0]
+    for i in range(1, n + 1):
+        j1 = i - 1
+        j2, w = -2, 0.0
+        if times[i] != times[j1]:
+            j2 = next((j for j in range(j1 - 1, -1, -1) if times[j] != times[j1]), -1)
+            w = (times[i] - times[j1]) / (times[j1] - (times[j2] if j2 >= 0 else -1.0))
+        table[i, n:] = j1, j2, w
+    return table
 
 
 @dataclass(frozen=True)
@@ -122,22 +175,42 @@ class DynamicModel:
         return len(self.gfm_dg)
 
     @cached_property
-    def kernel_args(self) -> tuple:
-        """The constants in :func:`_advance`'s order."""
-        prm = self.params
-        return (self.solve_bus, self.col_ptr, self.row_idx, self.l_val, self.d_inv, self.i_slack,
-                self.slack, self.y_slack, self.gfm_dg, self.gfm_pos, self.gfl_dg, self.gfl_pos,
-                1.0 / (1j * self.x_c), self.i_max, self.m_p, self.n_q, self.p_lim, self.q_lim,
-                prm.tau_f_s, prm.tau_gfl_s, self.reference, self.sn_mva, self.feeder.tol_pu,
-                self.feeder.max_iter)
+    def packed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The constants as :func:`_advance` reads them, four arrays (few arguments: numba's
+        dispatch costs per argument): integers, floats, complex and the scheme's table."""
+        prm, n_gfl = self.params, len(self.gfl_dg)
+        count = np.diff(self.col_ptr)
+        first = np.minimum(self.col_ptr[:-1], max(len(self.row_idx) - 1, 0))
+        tree = bool(np.all(count <= 1)) and len(self.row_idx) > 0
+        parent = np.where(count == 1, self.row_idx[first], -1) if tree else np.full(
+            len(count), -2)
+        l_par = np.where(count == 1, self.l_val[first], 0.0) if tree else np.zeros(len(count))
+        ints = np.concatenate([
+            [len(self.solve_bus), len(self.row_idx), self.n_gfm, n_gfl, self.slack,
+             self.reference, self.feeder.max_iter, self.feeder.n_bus], self.solve_bus,
+            self.col_ptr, self.row_idx, self.gfm_dg, self.gfm_pos, self.gfl_dg, self.gfl_pos,
+            parent]).astype(np.int64)
+        tol = self.feeder.tol_pu
+        floats = np.concatenate([
+            [prm.tau_f_s, prm.tau_gfl_s, self.sn_mva, tol, tol * STAGE_TOL_FACTOR],
+            self.i_max, self.m_p, self.n_q, self.p_lim[:, 0], self.p_lim[:, 1],
+            self.q_lim[:, 0], self.q_lim[:, 1]]).astype(float)
+        cplx = np.concatenate([self.l_val, self.d_inv, self.i_slack, self.y_slack,
+                               1.0 / (1j * self.x_c), l_par]).astype(complex)
+        return ints, floats, cplx, _rk_table(getattr(prm, "scheme", "heun"))
 
     @cached_property
-    def output_columns(self) -> tuple[slice, ...]:
-        """Column slices of the packed float outputs of :func:`_advance`: vm, va, p_dg, q_dg,
-        p_pcc, q_pcc, p_loss, q_loss, f_coi (one column each) and f_gfm."""
+    def output_width(self) -> int:
+        return 2 * self.feeder.n_bus + 2 * self.feeder.n_dg + 5 + self.n_gfm
+
+    @cached_property
+    def output_columns(self) -> tuple[slice | int, ...]:
+        """Columns of the packed float outputs of :func:`_advance`: vm, va, p_dg, q_dg (slices),
+        p_pcc, q_pcc, p_loss, q_loss, f_coi (one column each, an index) and f_gfm (a slice)."""
         n_bus, n_dg = self.feeder.n_bus, self.feeder.n_dg
         ends = np.cumsum([0, n_bus, n_bus, n_dg, n_dg, 1, 1, 1, 1, 1, self.n_gfm])
-        return tuple(slice(int(a), int(b)) for a, b in zip(ends[:-1], ends[1:], strict=True))
+        return tuple(int(a) if b - a == 1 and 4 <= k <= 8 else slice(int(a), int(b))
+                     for k, (a, b) in enumerate(zip(ends[:-1], ends[1:], strict=True)))
 
 
 @dataclass
@@ -311,7 +384,7 @@ def step(
     model: DynamicModel, state: DynamicsState, p_load_mw: np.ndarray, q_load_mvar: np.ndarray,
     p_set_mw: np.ndarray, q_set_mvar: np.ndarray,
 ) -> tuple[DynamicsState, DynamicsOutput]:
-    """One secondary step (``substeps`` Heun sub-steps) at loads (B, n_bus) and setpoints
+    """One secondary step (``substeps`` sub-steps of the scheme) at loads (B, n_bus) and setpoints
     (B, n_dg; GFM: P_set, Q_set, GFL: the commands, clipped here), all held over the step."""
     return _run(model, state, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar,
                 model.params.substeps)
@@ -333,13 +406,27 @@ def as_powerflow(
     voltages; loads and clipped commands (B, .) of the step). ``mismatch_*`` is what the DGs
     supply beyond their commands, sum_i (P_i - P_cmd,i): the quasi-static value in both modes
     (islanded the GFMs' droop share, grid-connected 0) once settled."""
+    mismatch = _mismatch(out.p_dg_mw, np.ascontiguousarray(p_cmd_mw, dtype=float),
+                         out.q_dg_mvar, np.ascontiguousarray(q_cmd_mvar, dtype=float))
     return PowerFlowResult(
         vm_pu=out.vm_pu, va_degree=out.va_degree, p_dg_mw=out.p_dg_mw, q_dg_mvar=out.q_dg_mvar,
         p_pcc_mw=out.p_pcc_mw, q_pcc_mvar=out.q_pcc_mvar, p_loss_mw=out.p_loss_mw,
-        q_loss_mvar=out.q_loss_mvar, mismatch_p_mw=(out.p_dg_mw - p_cmd_mw).sum(axis=1),
-        mismatch_q_mvar=(out.q_dg_mvar - q_cmd_mvar).sum(axis=1), freq_dev_hz=out.freq_dev_hz,
+        q_loss_mvar=out.q_loss_mvar, mismatch_p_mw=mismatch[0], mismatch_q_mvar=mismatch[1],
+        freq_dev_hz=out.freq_dev_hz,
         v_complex=v, p_load_mw=p_load_mw, q_load_mvar=q_load_mvar, converged=out.converged,
         iterations=out.iterations)
+
+
+@numba.njit(cache=True)
+def _mismatch(p_dg, p_cmd, q_dg, q_cmd):  # pragma: no cover (compiled)
+    """(2, B): per row sum_i (P_i - P_cmd,i) and the same for Q (one call: less overhead than
+    numpy's four)."""
+    out = np.zeros((2, p_dg.shape[0]))
+    for b in range(p_dg.shape[0]):
+        for i in range(p_dg.shape[1]):
+            out[0, b] += p_dg[b, i] - p_cmd[b, i]
+            out[1, b] += q_dg[b, i] - q_cmd[b, i]
+    return out
 
 
 def _clip_commands(
@@ -357,96 +444,109 @@ def _run(
     model: DynamicModel, state: DynamicsState, p_load: np.ndarray, q_load: np.ndarray,
     p_set: np.ndarray, q_set: np.ndarray, n_sub: int,
 ) -> tuple[DynamicsState, DynamicsOutput]:
-    """``n_sub`` Heun sub-steps in one compiled call, and the network at the end state."""
-    real = [np.ascontiguousarray(a, dtype=float) for a in (
+    """``n_sub`` sub-steps in one compiled call, and the network at the end state. The outputs
+    are allocated here (one compiled call returns nothing but the iteration count: boxing
+    arrays out of numba costs more than allocating them), the packed ones sliced into views."""
+    batch, n_gfm, n_gfl = p_load.shape[0], model.n_gfm, len(model.gfl_dg)
+    new = DynamicsState(np.empty((batch, n_gfm)), np.empty((batch, n_gfm)),
+                        np.empty((batch, n_gfm)), np.empty((batch, n_gfl)),
+                        np.empty((batch, n_gfl)), state.v_0_pu,
+                        np.empty((batch, model.feeder.n_bus), dtype=complex))
+    packed = np.empty((batch, model.output_width))
+    e = np.empty((batch, n_gfm), dtype=complex)
+    flags = np.empty((batch, n_gfm + 1), dtype=np.bool_)
+    its = _advance(*(np.ascontiguousarray(a, dtype=float) for a in (
         state.p_m_mw, state.q_m_mvar, state.delta_rad, state.p_gfl_mw, state.q_gfl_mvar,
-        state.v_0_pu)]
-    v = np.ascontiguousarray(state.v, dtype=complex)
-    inputs = [np.ascontiguousarray(a, dtype=float) for a in (p_load, q_load, p_set, q_set)]
-    p_m, q_m, delta, p_gfl, q_gfl, v, e, out, flags, its = _advance(
-        *real, v, *inputs, n_sub, model.h_s, *model.kernel_args)
+        state.v_0_pu, p_load, q_load, p_set, q_set)), np.ascontiguousarray(state.v, dtype=complex),
+        n_sub, model.h_s, *model.packed, new.p_m_mw, new.q_m_mvar, new.delta_rad, new.p_gfl_mw,
+        new.q_gfl_mvar, new.v, e, packed, flags)
     vm, va, p_dg, q_dg, p_pcc, q_pcc, p_loss, q_loss, f_coi, f_gfm = (
-        out[:, c] for c in model.output_columns)
-    n_gfm = model.n_gfm
-    result = DynamicsOutput(vm, va, p_dg, q_dg, p_pcc[:, 0], q_pcc[:, 0], p_loss[:, 0],
-                            q_loss[:, 0], f_coi[:, 0], f_gfm, e, flags[:, :n_gfm],
-                            flags[:, n_gfm], int(its))
-    return DynamicsState(p_m, q_m, delta, p_gfl, q_gfl, real[5], v), result
+        packed[:, c] for c in model.output_columns)
+    return new, DynamicsOutput(vm, va, p_dg, q_dg, p_pcc, q_pcc, p_loss, q_loss, f_coi, f_gfm,
+                               e, flags[:, :n_gfm], flags[:, n_gfm], its)
 
 
 @numba.njit(cache=True, inline="always")
-def _solve_ldl(x, col_ptr, row_idx, l_val, d_inv):  # pragma: no cover (compiled)
-    """x <- Y_aug^-1 x in place: forward substitution with L, 1 / D, backward with L^T."""
-    n = x.shape[0]
-    for k in range(n):
-        xk = x[k]
-        for p in range(col_ptr[k], col_ptr[k + 1]):
-            x[row_idx[p]] -= l_val[p] * xk
-    for k in range(n):
-        x[k] *= d_inv[k]
-    for k in range(n - 1, -1, -1):
-        s = x[k]
-        for p in range(col_ptr[k], col_ptr[k + 1]):
-            s -= l_val[p] * x[row_idx[p]]
-        x[k] = s
-
-
-@numba.njit(cache=True, inline="always")
-def _network(cs, i_fix, v, e, y_c, i_max, gfm_pos, col_ptr, row_idx, l_val, d_inv, tol,
-             max_iter, new):  # pragma: no cover (compiled)
+def _network(cs, i_fix, v, e, y_c, i_max, gfm_pos, factors, tol, max_iter,
+             y):  # pragma: no cover (compiled)
     """The Z-bus fixed point V = Z (i_fix + conj(S / V) + limiter corrections), in place on
     ``v`` (n_s,) from its warm start; ``cs`` = conj(S) of the constant-power injections (pu),
     ``i_fix`` the Norton currents y_c E plus the infinite bus's. A GFM whose |I| exceeds its cap
     gets the correction I (cap / |I| - 1), so it injects the capped current. Returns the
-    iterations used, -1 if not converged (iteration cap or NaN)."""
+    iterations used, -1 if not converged (iteration cap or NaN).
+
+    Z is applied as forward substitution with L (into ``y``), then 1 / D and the backward
+    substitution with L^T fused with the update: the backward pass writes the new V straight
+    into ``v`` (a bus's L^T row reads only buses after it in the order, already new) and
+    measures the step on the way. ``factors``: (col_ptr, row_idx, l_val, d_inv, parent, l_par);
+    where every column of L has at most one entry (a tree), ``parent`` / ``l_par`` hold it (-1:
+    none) and the loops skip the column pointers (20 % faster); ``parent[0] == -2`` otherwise."""
+    col_ptr, row_idx, l_val, d_inv, parent, l_par = factors
     n = v.shape[0]
+    tol_sq = tol * tol
     for it in range(max_iter):
         for k in range(n):
             vr, vi = v[k].real, v[k].imag
-            new[k] = i_fix[k] + cs[k] * v[k] * (1.0 / (vr * vr + vi * vi))
+            y[k] = i_fix[k] + cs[k] * v[k] * (1.0 / (vr * vr + vi * vi))
         for g in range(gfm_pos.shape[0]):
-            i_g = y_c[g] * (e[g] - v[gfm_pos[g]])
-            mag = abs(i_g)
-            if mag > i_max[g]:
-                new[gfm_pos[g]] += i_g * (i_max[g] / mag - 1.0)
-        _solve_ldl(new, col_ptr, row_idx, l_val, d_inv)
+            if i_max[g] < np.inf:
+                i_g = y_c[g] * (e[g] - v[gfm_pos[g]])
+                mag = abs(i_g)
+                if mag > i_max[g]:
+                    y[gfm_pos[g]] += i_g * (i_max[g] / mag - 1.0)
+        if parent[0] == -2:  # general pattern: L by columns
+            for k in range(n):
+                yk = y[k]
+                for p in range(col_ptr[k], col_ptr[k + 1]):
+                    y[row_idx[p]] -= l_val[p] * yk
+        else:  # a tree (radial feeder, no fill-in): one entry per column, its parent's
+            for k in range(n):
+                pk = parent[k]
+                if pk >= 0:
+                    y[pk] -= l_par[k] * y[k]
         step_sq = 0.0
-        for k in range(n):
-            d = new[k] - v[k]
+        for k in range(n - 1, -1, -1):
+            x = y[k] * d_inv[k]
+            if parent[0] == -2:
+                for p in range(col_ptr[k], col_ptr[k + 1]):
+                    x -= l_val[p] * v[row_idx[p]]
+            elif parent[k] >= 0:
+                x -= l_par[k] * v[parent[k]]
+            d = x - v[k]
             sq = d.real * d.real + d.imag * d.imag
             if not sq <= step_sq:  # a NaN is kept
                 step_sq = sq
-            v[k] = new[k]
-        if step_sq < tol * tol:
+            v[k] = x
+        if step_sq < tol_sq:
             return it + 1
     return -1
 
 
 @numba.njit(cache=True, inline="always")
-def _stage(x, row, cs_load, v, factors, devices, scalars, work, deriv,
+def _stage(x, row, cs_load, v, factors, devices, scalars, work, deriv, tol,
            limited):  # pragma: no cover (compiled)
-    """One stage of a row: E from the state ``x`` = (P_m, Q_m, delta, P, Q), the network
-    (``v`` in place), each GFM's S_e (pu) and the derivatives [dP_m, dQ_m, d delta, dP, dQ]
-    into the rows of ``deriv``; ``limited`` is set where a current cap acts. Returns the
-    iterations (-1: not converged). Arguments are grouped in tuples (inlined: no call cost)."""
-    pm, qm, dl, pl, ql = x
+    """One stage of a row: E from the state ``x`` (5, .) = [P_m, Q_m, delta, P, Q], the
+    network to ``tol`` (``v`` in place from its warm start), each GFM's S_e (pu) and the
+    derivatives [dP_m, dQ_m, d delta, dP, dQ] into the rows of ``deriv``; ``limited`` is set
+    where a current cap acts. Returns the iterations (-1: not converged). Arguments are grouped
+    in tuples (inlined: no call cost)."""
     v0, pset, qset, pc, qc = row
-    col_ptr, row_idx, l_val, d_inv, i_slack = factors
+    i_slack = factors[6]
     gfm_pos, gfl_pos, y_c, i_max, m_p, n_q = devices
-    tau_f, tau_gfl, ref, sn, tol, max_iter = scalars
+    tau_f, tau_gfl, ref, sn, max_iter = scalars
     e, s_e, cs, i_fix, new = work
-    n_gfm = pm.shape[0]
+    n_gfm, n_gfl = gfm_pos.shape[0], gfl_pos.shape[0]
     for k in range(v.shape[0]):
         cs[k] = cs_load[k]
         i_fix[k] = i_slack[k]
-    for g in range(pl.shape[0]):
-        cs[gfl_pos[g]] += complex(pl[g], -ql[g]) / sn
+    for g in range(n_gfl):
+        cs[gfl_pos[g]] += complex(x[3, g], -x[4, g]) / sn
     for g in range(n_gfm):
-        e[g] = (v0[g] + n_q[g] * (qset[g] - qm[g])) * complex(math.cos(dl[g]), math.sin(dl[g]))
+        e[g] = (v0[g] + n_q[g] * (qset[g] - x[1, g])) * complex(math.cos(x[2, g]),
+                                                                  math.sin(x[2, g]))
         i_fix[gfm_pos[g]] += y_c[g] * e[g]
-    its = _network(cs, i_fix, v, e, y_c, i_max, gfm_pos, col_ptr, row_idx, l_val, d_inv, tol,
-                   max_iter, new)
-    frame = m_p[ref] * (pset[ref] - pm[ref]) if ref >= 0 else 0.0
+    its = _network(cs, i_fix, v, e, y_c, i_max, gfm_pos, factors[:6], tol, max_iter, new)
+    frame = m_p[ref] * (pset[ref] - x[0, ref]) if ref >= 0 else 0.0
     for g in range(n_gfm):
         vg = v[gfm_pos[g]]
         i_g = y_c[g] * (e[g] - vg)
@@ -455,43 +555,69 @@ def _stage(x, row, cs_load, v, factors, devices, scalars, work, deriv,
             i_g *= i_max[g] / mag
             limited[g] = True
         s_e[g] = vg * np.conj(i_g)
-        deriv[0, g] = (s_e[g].real * sn - pm[g]) / tau_f
-        deriv[1, g] = (s_e[g].imag * sn - qm[g]) / tau_f
-        deriv[2, g] = TWO_PI * (m_p[g] * (pset[g] - pm[g]) - frame)
-    for g in range(pl.shape[0]):
-        deriv[3, g] = (pc[g] - pl[g]) / tau_gfl
-        deriv[4, g] = (qc[g] - ql[g]) / tau_gfl
+        deriv[0, g] = (s_e[g].real * sn - x[0, g]) / tau_f
+        deriv[1, g] = (s_e[g].imag * sn - x[1, g]) / tau_f
+        deriv[2, g] = TWO_PI * (m_p[g] * (pset[g] - x[0, g]) - frame)
+    for g in range(n_gfl):
+        deriv[3, g] = (pc[g] - x[3, g]) / tau_gfl
+        deriv[4, g] = (qc[g] - x[4, g]) / tau_gfl
     return its
 
 
 @numba.njit(cache=True)
-def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, v, p_load, q_load, p_set, q_set, n_sub, h,
-             solve_bus, col_ptr, row_idx, l_val, d_inv, i_slack, slack, y_slack, gfm_dg, gfm_pos,
-             gfl_dg, gfl_pos, y_c, i_max, m_p, n_q, p_lim, q_lim, tau_f, tau_gfl, ref, sn, tol,
-             max_iter):  # pragma: no cover (compiled)
-    """``n_sub`` Heun sub-steps of every row, then the outputs at the end state (module
-    docstring). Returns the new state arrays (P_m, Q_m, delta, P, Q, V), E, the packed float
-    outputs [vm | va | p_dg | q_dg | p_pcc, q_pcc, p_loss, q_loss, f_coi | f_gfm], the flags
-    [current_limited | converged] and the most iterations of one solve."""
-    batch, n_bus = p_load.shape
-    n_dg, n_gfm, n_gfl, n = p_set.shape[1], gfm_dg.shape[0], gfl_dg.shape[0], solve_bus.shape[0]
-    pm, qm, dl = p_m.copy(), q_m.copy(), delta.copy()
-    pl, ql, v_out = p_gfl.copy(), q_gfl.copy(), v.copy()
-    out = np.zeros((batch, 2 * n_bus + 2 * n_dg + 5 + n_gfm))
-    e_out = np.empty((batch, n_gfm), dtype=np.complex128)
-    flags = np.zeros((batch, n_gfm + 1), dtype=np.bool_)
-    cs_load, vs = np.empty(n, dtype=np.complex128), np.empty(n, dtype=np.complex128)
-    v_prev = np.empty(n, dtype=np.complex128)
-    cs, i_fix = np.empty(n, dtype=np.complex128), np.empty(n, dtype=np.complex128)
-    new = np.empty(n, dtype=np.complex128)
-    e, s_e = np.empty(n_gfm, dtype=np.complex128), np.empty(n_gfm, dtype=np.complex128)
+def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, p_load, q_load, p_set, q_set, v, n_sub, h,
+             ci, cf, cc, rk, o_pm, o_qm, o_dl, o_pl, o_ql, o_v, o_e, out,
+             flags):  # pragma: no cover (compiled)
+    """``n_sub`` sub-steps of the explicit Runge-Kutta scheme ``rk`` on every row, then the
+    outputs at the end state (module docstring), into the ``o_*`` state arrays, E (``o_e``),
+    the packed float outputs ``out`` [vm | va | p_dg | q_dg | p_pcc, q_pcc, p_loss, q_loss,
+    f_coi | f_gfm] and ``flags`` [current_limited | converged]. Constants packed by
+    :attr:`DynamicModel.packed`. Returns the most iterations of one solve."""
+    n, nnz, n_gfm, n_gfl, slack, ref, max_iter, n_bus = (ci[0], ci[1], ci[2], ci[3], ci[4],
+                                                           ci[5], ci[6], ci[7])
+    o = 8
+    solve_bus = ci[o:o + n]
+    col_ptr = ci[o + n:o + 2 * n + 1]
+    o += 2 * n + 1
+    row_idx = ci[o:o + nnz]
+    o += nnz
+    gfm_dg, gfm_pos = ci[o:o + n_gfm], ci[o + n_gfm:o + 2 * n_gfm]
+    o += 2 * n_gfm
+    gfl_dg, gfl_pos = ci[o:o + n_gfl], ci[o + n_gfl:o + 2 * n_gfl]
+    parent = ci[o + 2 * n_gfl:o + 2 * n_gfl + n]
+    tau_f, tau_gfl, sn, tol, tol_stage = cf[0], cf[1], cf[2], cf[3], cf[4]
+    o = 5
+    i_max, m_p, n_q = cf[o:o + n_gfm], cf[o + n_gfm:o + 2 * n_gfm], cf[o + 2 * n_gfm:o + 3 * n_gfm]
+    o += 3 * n_gfm
+    p_lo, p_hi = cf[o:o + n_gfl], cf[o + n_gfl:o + 2 * n_gfl]
+    q_lo, q_hi = cf[o + 2 * n_gfl:o + 3 * n_gfl], cf[o + 3 * n_gfl:o + 4 * n_gfl]
+    l_val, d_inv = cc[:nnz], cc[nnz:nnz + n]
+    i_slack, y_slack = cc[nnz + n:nnz + 2 * n], cc[nnz + 2 * n:nnz + 2 * n + n_bus]
+    y_c = cc[nnz + 2 * n + n_bus:nnz + 2 * n + n_bus + n_gfm]
+    l_par = cc[nnz + 2 * n + n_bus + n_gfm:nnz + 3 * n + n_bus + n_gfm]
+    n_stage = rk.shape[0] - 1
+    batch, n_dg = p_load.shape[0], p_set.shape[1]
+
+    cwork = np.empty((n_stage + 8) * n + 2 * n_gfm, dtype=np.complex128)
+    vst = cwork[:n_stage * n].reshape((n_stage, n))  # V of each stage of the sub-step
+    o = n_stage * n
+    cs_load, vs, v_prev = cwork[o:o + n], cwork[o + n:o + 2 * n], cwork[o + 2 * n:o + 3 * n]
+    cs, i_fix, new = cwork[o + 3 * n:o + 4 * n], cwork[o + 4 * n:o + 5 * n], cwork[
+        o + 5 * n:o + 6 * n]
+    o += 8 * n
+    e, s_e = cwork[o:o + n_gfm], cwork[o + n_gfm:o + 2 * n_gfm]
     width = max(n_gfm, n_gfl)
-    k1, k2, x0 = np.zeros((5, width)), np.zeros((5, width)), np.zeros((5, width))
-    pc, qc = np.empty(n_gfl), np.empty(n_gfl)
-    pset, qset = np.empty(n_gfm), np.empty(n_gfm)
-    factors = (col_ptr, row_idx, l_val, d_inv, i_slack)
+    fwork = np.zeros((n_stage + 2) * 5 * width + 2 * n_gfl + 2 * n_gfm)
+    k = fwork[:n_stage * 5 * width].reshape((n_stage, 5, width))
+    x = fwork[n_stage * 5 * width:(n_stage + 1) * 5 * width].reshape((5, width))
+    xs = fwork[(n_stage + 1) * 5 * width:(n_stage + 2) * 5 * width].reshape((5, width))
+    o = (n_stage + 2) * 5 * width
+    pc, qc = fwork[o:o + n_gfl], fwork[o + n_gfl:o + 2 * n_gfl]
+    pset, qset = fwork[o + 2 * n_gfl:o + 2 * n_gfl + n_gfm], fwork[
+        o + 2 * n_gfl + n_gfm:o + 2 * n_gfl + 2 * n_gfm]
+    factors = (col_ptr, row_idx, l_val, d_inv, parent, l_par, i_slack)
     devices = (gfm_pos, gfl_pos, y_c, i_max, m_p, n_q)
-    scalars = (tau_f, tau_gfl, ref, sn, tol, max_iter)
+    scalars = (tau_f, tau_gfl, ref, sn, max_iter)
     work = (e, s_e, cs, i_fix, new)
     most = 0
     for b in range(batch):
@@ -500,53 +626,79 @@ def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, v, p_load, q_load, p_set, q_set
             cs_load[j] = complex(-p_load[b, bus], q_load[b, bus]) / sn
             vs[j] = v[b, bus]
         for g in range(n_gfl):
-            pc[g] = min(max(p_set[b, gfl_dg[g]], p_lim[g, 0]), p_lim[g, 1])
-            qc[g] = min(max(q_set[b, gfl_dg[g]], q_lim[g, 0]), q_lim[g, 1])
+            pc[g] = min(max(p_set[b, gfl_dg[g]], p_lo[g]), p_hi[g])
+            qc[g] = min(max(q_set[b, gfl_dg[g]], q_lo[g]), q_hi[g])
+            x[3, g], x[4, g] = p_gfl[b, g], q_gfl[b, g]
         for g in range(n_gfm):
             pset[g], qset[g] = p_set[b, gfm_dg[g]], q_set[b, gfm_dg[g]]
-        x = (pm[b], qm[b], dl[b], pl[b], ql[b])
+            x[0, g], x[1, g], x[2, g] = p_m[b, g], q_m[b, g], delta[b, g]
+            flags[b, g] = False
+        row = (v_0[b], pset, qset, pc, qc)
         limited = flags[b, :n_gfm]
-        its = 0
-        for s in range(2 * n_sub + 1):  # stages: x_0, then per sub-step predictor, corrector
-            if s % 2 == 1:  # predictor: x0 = x, x = x0 + h k1, V from V(t) + (V(t) - V(t - h))
-                for r in range(5):
-                    for g in range(x[r].shape[0]):
-                        x0[r, g] = x[r][g]
-                        x[r][g] += h * k1[r, g]
-                for j in range(n):
-                    v_new = 2.0 * vs[j] - (vs[j] if s == 1 else v_prev[j])
-                    v_prev[j] = vs[j]
-                    vs[j] = v_new
-            elif s > 0:  # corrector: x = x0 + h / 2 (k1 + k2), also the next first stage
-                for r in range(5):
-                    for g in range(x[r].shape[0]):
-                        x[r][g] = x0[r, g] + 0.5 * h * (k1[r, g] + k2[r, g])
-            deriv = k2 if s % 2 == 1 else k1
-            its = _stage(x, (v_0[b], pset, qset, pc, qc), cs_load, vs, factors, devices, scalars,
-                         work, deriv, limited)
-            most = max(most, its)
+        its = _stage(x, row, cs_load, vs, factors, devices, scalars, work, k[0], tol, limited)
+        most = max(most, its)
+        for sub in range(n_sub):
             if its < 0:
                 break
+            for j in range(n):
+                vst[0, j] = vs[j]
+            for i in range(1, n_stage + 1):  # stages 1 .. S-1, then the end state (i = S)
+                for r in range(5):
+                    for g in range(n_gfm if r < 3 else n_gfl):
+                        acc = 0.0
+                        for m in range(i):
+                            acc += rk[i, m] * k[m, r, g]
+                        xs[r, g] = x[r, g] + h * acc
+                # warm start: from V of stage j1, extrapolated in time along j1 - j2
+                j1, j2, w = int(rk[i, n_stage]), int(rk[i, n_stage + 1]), rk[i, n_stage + 2]
+                vi = vs if i == n_stage else vst[i]
+                if j2 == -1 and sub == 0:
+                    j2 = -2  # no earlier sub-step at these inputs
+                for j in range(n):
+                    base = vst[j1, j]
+                    if j2 == -2:
+                        vi[j] = base
+                    else:
+                        vi[j] = base + w * (base - (v_prev[j] if j2 == -1 else vst[j2, j]))
+                if i == n_stage:
+                    for j in range(n):
+                        v_prev[j] = vst[0, j]
+                    for r in range(5):
+                        for g in range(n_gfm if r < 3 else n_gfl):
+                            x[r, g] = xs[r, g]
+                    its = _stage(x, row, cs_load, vs, factors, devices, scalars, work, k[0],
+                                 tol, limited)
+                else:
+                    its = _stage(xs, row, cs_load, vi, factors, devices, scalars, work, k[i],
+                                 tol_stage, limited)
+                most = max(most, its)
+                if its < 0:
+                    break
         flags[b, n_gfm] = its >= 0
         for j in range(n):
-            v_out[b, solve_bus[j]] = vs[j]
+            o_v[b, solve_bus[j]] = vs[j]
+        if slack >= 0:
+            o_v[b, slack] = v[b, slack]
         for g in range(n_gfm):
-            e_out[b, g] = e[g]
-        _row_outputs(out[b], v_out[b], slack, y_slack, p_load[b], q_load[b], gfm_dg, gfl_dg, s_e,
-                     pl[b], ql[b], m_p, pset, pm[b], ref, sn)
-    return pm, qm, dl, pl, ql, v_out, e_out, out, flags, most
+            o_e[b, g] = e[g]
+            o_pm[b, g], o_qm[b, g], o_dl[b, g] = x[0, g], x[1, g], x[2, g]
+        for g in range(n_gfl):
+            o_pl[b, g], o_ql[b, g] = x[3, g], x[4, g]
+        _row_outputs(out[b], o_v[b], slack, y_slack, p_load[b], q_load[b], gfm_dg, gfl_dg, s_e,
+                     o_pl[b], o_ql[b], m_p, pset, o_pm[b], ref, sn, n_dg)
+    return most
 
 
 @numba.njit(cache=True, inline="always")
 def _row_outputs(out, v, slack, y_slack, p_load, q_load, gfm_dg, gfl_dg, s_e, pl, ql, m_p, pset,
-                 pm, ref, sn):  # pragma: no cover (compiled)
+                 pm, ref, sn, n_dg):  # pragma: no cover (compiled)
     """One row's packed outputs (layout in :func:`_advance`) from its solved network."""
     n_bus, n_gfm = v.shape[0], gfm_dg.shape[0]
-    n_dg = n_gfm + gfl_dg.shape[0]
     base = 2 * n_bus + 2 * n_dg
     for j in range(n_bus):
         out[j] = abs(v[j])
         out[n_bus + j] = math.degrees(math.atan2(v[j].imag, v[j].real))
+    out[base] = out[base + 1] = out[base + 4] = 0.0
     if slack >= 0:
         i_s = 0j
         for j in range(n_bus):
