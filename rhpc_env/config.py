@@ -590,6 +590,13 @@ def _validate_cyber(cfg: ScenarioConfig) -> None:
     for i, (src, dst) in enumerate(fdi.links or ()):
         _check(src in names and dst in names, f"fdi.links[{i}]",
                f"({src!r}, {dst!r}) must name two DGs; DGs are {names}")
+    senders: dict[str, set[str]] = {}
+    for src, dst in fdi.links or ():
+        senders.setdefault(dst, set()).add(src)
+    for dst, srcs in senders.items():
+        _check(len(srcs) <= fdi.f, "fdi.links",
+               f"{dst} receives {len(srcs)} compromised links ({sorted(srcs)}), more than "
+               f"f = {fdi.f}: the f-local model allows at most f per receiver")
     det = cfg.detectors
     for i, s in enumerate(det.residual_std):
         _check_positive(s, f"detectors.residual_std[{i}]")

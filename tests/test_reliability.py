@@ -54,6 +54,18 @@ def test_unknown_fdi_attack_is_a_config_error(tmp_path):
         load_config(scenario_yaml(tmp_path, fdi={"attack": "nope"}))
 
 
+def test_fixed_links_respect_the_f_local_bound(tmp_path):
+    links = [["DG2", "DG3"], ["DG4", "DG3"], ["DG5", "DG3"]]
+    with pytest.raises(ConfigError, match=r"fdi.links: DG3 receives 3 compromised links .*"
+                                          r"more than f = 1"):
+        load_config(scenario_yaml(tmp_path, fdi={"links": links}))
+    with pytest.raises(ConfigError, match="DG3 receives 2 compromised links"):
+        RHPCCore("islanded", 1, options=EnvOptions(
+            compromised_links=[("DG2", "DG3"), ("DG4", "DG3")]))
+    ok = load_config(scenario_yaml(tmp_path, fdi={"links": links, "f": 3, "per_node": 1}))
+    assert len(ok.fdi.links) == 3
+
+
 def test_fdi_attack_yaml_path_is_resolved_beside_the_config(tmp_path):
     (tmp_path / "mine.yaml").write_text("kind: bias\na: 0.05\n")
     cfg = load_config(scenario_yaml(tmp_path, fdi={"attack": "mine.yaml"}))
