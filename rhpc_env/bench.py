@@ -32,6 +32,19 @@ scenario's RMS model instead of the power flow (``physics: dynamic``; the breakd
 flow" is then the dynamics step, and the pandapower baseline, a power-flow one, is skipped:
 null). ``core --physics`` likewise. ``--substeps N`` and ``--scheme heun|rk4`` (env and core)
 override the scenario's ``dynamics`` section, to time other integrator settings.
+
+``env`` also times our dynamic model against ANDES's time-domain simulation (``speedup_vs_andes``,
+target >= 25) on the 33-bus cross-check case of tests/test_andes.py
+(``rhpc_env.grid.andes_case.feeder_case``: the islanded case33bw scenario, GFMs as GENCLS, GFLs
+held, a 0.2 MW load step at t = 0.1 s), the same 2 s run on both sides at the same h = 1 ms,
+measured side by side in this process (one BLAS thread): ANDES's ``TDS.run`` alone (its TDS
+initialisation and fixed-step trapezoid run; not the system build or power flow, a fresh system
+per repeat) against our ``dynamics.step`` calls at dt = h (one RK4 step per call, 2000 calls,
+after a compiling warm-up), best of ``REPEATS`` each, the garbage collector off (as ``timeit``),
+before the env figures; the ratio ANDES / ours.
+``speedup_vs_andes_default_step`` is the same with ours at the default dt = 10 ms (200 calls,
+one RK4 step each; ANDES still at 1 ms). Both are null where andes is not importable (it is
+imported lazily, only for this figure), whatever ``--physics``.
 """
 
 from __future__ import annotations
@@ -326,6 +339,20 @@ def _breakdown(env, steps: int, rng: np.random.Generator) -> dict[str, float]:
     return {k: v / total for k, v in parts.items()}
 
 
+def andes_speedups(repeats: int = REPEATS) -> tuple[float | None, float | None]:
+    """(``speedup_vs_andes``, ``speedup_vs_andes_default_step``): ANDES's ``TDS.run`` time over
+    ours at dt = 1 ms and at dt = 10 ms on the 33-bus cross-check case (module docstring), or
+    (None, None) if andes cannot be imported."""
+    try:
+        import andes  # noqa: F401  (optional: rhpc-env[andes])
+    except ImportError:
+        return None, None
+    from rhpc_env.grid import andes_case
+
+    t = andes_case.timing(andes_case.feeder_case(), repeats=repeats)
+    return t.andes_s / t.ours_s, t.andes_s / t.ours_default_s
+
+
 def _runpp_solver(cfg: ScenarioConfig) -> Callable:
     """``powerflow.solve`` that also runs ``pp.runpp`` on every row's injections, as a
     pandapower-based env would each step (the fast solution keeps the semantics)."""
@@ -355,6 +382,7 @@ def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
     import rhpc_env
     from rhpc_env import sim
 
+    vs_andes, vs_andes_default = andes_speedups()  # first: a fresh process, as the tests
     rng = np.random.default_rng(seed)
     scenario = _scenario(physics, dynamics)
     env = rhpc_env.parallel_env(scenario)
@@ -392,6 +420,8 @@ def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
         "single_step_us": single_s * 1e6,
         "pandapower_step_us": None if baseline_s is None else baseline_s * 1e6,
         "breakdown": shares,
+        "speedup_vs_andes": vs_andes,
+        "speedup_vs_andes_default_step": vs_andes_default,
     }
 
 
@@ -405,6 +435,12 @@ def _print_env(r: dict) -> None:
               f"(speedup {r['speedup_vs_pandapower_step']:,.0f}x; target >= 100)")
     print(f"  vector env, B = 256      {r['env_steps_per_s_vec256']:,.0f} env-steps/s "
           "(target >= 50,000)")
+    if r["speedup_vs_andes"] is None:
+        print("  dynamics vs ANDES TDS    n/a (andes not installed)")
+    else:
+        print(f"  dynamics vs ANDES TDS    {r['speedup_vs_andes']:,.0f}x at dt = h = 1 ms "
+              f"(target >= 25), {r['speedup_vs_andes_default_step']:,.0f}x at dt = 10 ms "
+              "(33-bus load step, 2 s)")
     print("  breakdown of a single step: " + ", ".join(
         f"{k} {v:.0%}" for k, v in r["breakdown"].items()))
 

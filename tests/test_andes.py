@@ -1,7 +1,9 @@
 """ANDES cross-check of the primary dynamics (rhpc_env.grid.dynamics; DESIGN.md 2b, issue 10).
 
 Run with ``python -m pytest -m slow tests/test_andes.py`` in a venv that has ANDES
-(``pip install rhpc-env[andes]``; measured with andes 2.0.0); skipped without it.
+(``pip install rhpc-env[andes]``; measured with andes 2.0.0); skipped without it. The cases and
+runs are rhpc_env/grid/andes_case.py's (shared with ``python -m rhpc_env.bench env``); the one
+test here that is not slow (test_bench_without_andes) checks the bench without ANDES.
 
 The mapping. With n_q = 0 (constant |E|) a GFM of ours is ANDES's classical machine GENCLS.
 Ours, on the DG's rating S_n, with m_p in Hz/MW and f_n the nominal frequency (60 Hz)::
@@ -65,60 +67,44 @@ The builder sets the configs on the models (rhpc_env/grid/andes_case.py).
 """
 
 import dataclasses
-import time
+import importlib.util
+import sys
 
 import numpy as np
 import pandapower as pp
 import pytest
+from scipy.interpolate import CubicSpline
 
-andes = pytest.importorskip("andes")
+from rhpc_env import bench
+from rhpc_env.config import DGConfig, load_config
+from rhpc_env.grid import andes_case as ac
+from rhpc_env.grid import powerflow
+from rhpc_env.grid.andes_case import H_S, STEP_MW, T_END_S, T_STEP_S, Case
 
-from scipy.interpolate import CubicSpline  # noqa: E402
-
-from rhpc_env.config import DGConfig, load_config  # noqa: E402
-from rhpc_env.grid import andes_case as ac  # noqa: E402
-from rhpc_env.grid import dynamics as dyn  # noqa: E402
-from rhpc_env.grid import powerflow  # noqa: E402
-
-pytestmark = pytest.mark.slow
-
-T_STEP_S, T_END_S, H_S = 0.1, 2.0, 1e-3
-STEP_MW = 0.2
 REL_F, REL_P = 2.5e-3, 5e-4  # asserted bounds, fractions of the peak deviation (docstring)
+HAVE_ANDES = importlib.util.find_spec("andes") is not None
 
 
-@pytest.fixture(scope="module", autouse=True)
+def andes_test(fn):
+    """Slow (``-m slow``), and skipped without ANDES."""
+    needs = pytest.mark.skipif(not HAVE_ANDES, reason="needs andes (pip install rhpc-env[andes])")
+    return pytest.mark.slow(needs(pytest.mark.usefixtures("_quiet_andes")(fn)))
+
+
+def test_bench_without_andes(monkeypatch):
+    """Not slow, no ANDES needed: with andes not importable the bench's ANDES figures are None
+    (``speedup_vs_andes``: null) and nothing else breaks; our side of the case still builds."""
+    monkeypatch.setitem(sys.modules, "andes", None)  # ``import andes`` raises ImportError
+    assert bench.andes_speedups() == (None, None)
+    with pytest.raises(ImportError):
+        ac.timing(ac.feeder_case(), repeats=1)
+
+
+@pytest.fixture(scope="module")
 def _quiet_andes():
+    import andes
+
     andes.config_logger(stream_level=40)  # errors only (ANDES logs every Alter at INFO)
-
-
-@dataclasses.dataclass
-class Case:
-    """Our model at its equilibrium and the load step of one case (arrays (1, .) as in dyn)."""
-
-    model: dyn.DynamicModel
-    state: dyn.DynamicsState
-    out0: dyn.DynamicsOutput
-    p_load: np.ndarray
-    q_load: np.ndarray
-    p_set: np.ndarray
-    q_set: np.ndarray
-    step: np.ndarray  # (n_bus,) MW added at T_STEP_S
-
-
-def _prepare(cfg, feeder, step) -> Case:
-    """Our model with n_q = 0 at h = dt = 1 ms, at the equilibrium of the table setpoints whose
-    GFM P_set is then moved onto the equilibrium P_m (so the start has omega = 1 everywhere)."""
-    model = dyn.build_dynamics(cfg, dyn.DynamicsParams(substeps=1), feeder)
-    model = dataclasses.replace(model, n_q=np.zeros(model.n_gfm))  # constant EMF, as GENCLS
-    pl, ql = feeder.base_p_load_mw[None], feeder.base_q_load_mvar[None]
-    ps = np.array([[dg.p_mw for dg in cfg.dgs]])
-    qs = np.array([[dg.q_mvar for dg in cfg.dgs]])
-    state, _ = dyn.initialise(model, pl, ql, ps, qs)
-    ps[0, model.gfm_dg] = state.p_m_mw[0]
-    state, out0 = dyn.initialise(model, pl, ql, ps, qs)
-    assert out0.converged.all() and np.abs(out0.freq_gfm_hz).max() < 1e-9
-    return Case(model, state, out0, pl, ql, ps, qs, step)
 
 
 def _two_gfm_net(cfg):
@@ -147,37 +133,17 @@ def small():
         feeder = powerflow.build_feeder(cfg)
     step = np.zeros(feeder.n_bus)
     step[1] = STEP_MW
-    return _prepare(cfg, feeder, step)
+    return ac.prepare_case(cfg, feeder, step)
 
 
 @pytest.fixture(scope="module")
 def feeder33():
     """The islanded case33bw scenario (GFLs held), the step spread by base share."""
-    cfg = dataclasses.replace(load_config("islanded"), dt_s=H_S)
-    feeder = powerflow.build_feeder(cfg)
-    return _prepare(cfg, feeder, feeder.base_p_load_mw * STEP_MW / feeder.base_p_load_mw.sum())
-
-
-def _ours(case: Case, t_end=T_END_S):
-    """Our run: times (n,), P_e and Q_e (n, n_gfm), f per GFM (n, n_gfm), f COI (n,), wall."""
-    model, dt = case.model, case.model.dt_s
-    n = round(t_end / dt)
-    st, rows = case.state, []
-    start = time.perf_counter()
-    for k in range(n):
-        load = case.p_load + (case.step if k * dt >= T_STEP_S - 1e-12 else 0.0)
-        st, o = dyn.step(model, st, load, case.q_load, case.p_set, case.q_set)
-        rows.append((o.p_dg_mw[0, model.gfm_dg], o.q_dg_mvar[0, model.gfm_dg],
-                     o.freq_gfm_hz[0], o.freq_dev_hz[0]))
-    wall = time.perf_counter() - start
-    p, q, f, coi = (np.array(c) for c in zip(*rows, strict=True))
-    return np.arange(1, n + 1) * dt, p, q, f, coi, wall
+    return ac.feeder_case()
 
 
 def _andes(case: Case, t_end=T_END_S, **kwargs) -> ac.AndesResult:
-    ss = ac.build_system(case.model, case.out0, case.p_load[0], case.q_load[0], case.step,
-                         t_step_s=T_STEP_S, tf_s=t_end, h_s=H_S, **kwargs)
-    res = ac.run_tds(ss)
+    res = ac.run_andes(case, t_end, **kwargs)
     assert res.exit_code == 0 and not res.busted
     return res
 
@@ -205,12 +171,13 @@ def _relative_errors(case: Case, ours, res: ac.AndesResult):
 @pytest.fixture(scope="module", params=["small", "feeder33"])
 def run_pair(request):
     case = request.getfixturevalue(request.param)
-    return request.param, case, _ours(case), _andes(case)
+    return request.param, case, ac.run_ours(case), _andes(case)
 
 
 # --------------------------------------------------------------------------------------------
 
 
+@andes_test
 def test_gencls_parameters():
     """The mapping on the default DG: M = 6 s, D = 120 on 1 MVA."""
     m, d = ac.gencls_params(0.5, 0.05, 1.0, 60.0)
@@ -219,6 +186,7 @@ def test_gencls_parameters():
     assert ac.gencls_params(1.0, 0.05, 0.5, 60.0) == pytest.approx((6.0, 120.0), rel=1e-12)
 
 
+@andes_test
 def test_power_flow_is_our_equilibrium(feeder33, small):
     """ANDES's power flow and GENCLS initialisation reproduce our initial state: |V| at every
     bus, each GFM's P_e, Q_e and |E|, and ANDES's M, D on its system base."""
@@ -239,12 +207,13 @@ def test_power_flow_is_our_equilibrium(feeder33, small):
         assert gen.D.v == pytest.approx(d * s_n / sb, rel=1e-12)
 
 
+@andes_test
 def test_instant_after_the_step_splits_alike(feeder33):
     """1 ms after the load step both models split it the same way: 0.1078 / 0.0925 MW on the
     feeder, 0.2003 in all (ANDES with its event bracket shrunk to 1e-6 s, so that its samples
     fall 1e-6 s off ours)."""
     case = feeder33
-    t, p, *_ = _ours(case, t_end=T_STEP_S + 0.01)
+    t, p, *_ = ac.run_ours(case, t_end_s=T_STEP_S + 0.01)
     res = _andes(case, t_end=T_STEP_S + 0.01, event_eps_s=1e-6)
     p0 = case.out0.p_dg_mw[0, case.model.gfm_dg]
     k = int(np.argmin(np.abs(t - (T_STEP_S + H_S))))
@@ -255,6 +224,7 @@ def test_instant_after_the_step_splits_alike(feeder33):
     assert (p[k] - p0).sum() == pytest.approx(0.2003, abs=1e-4)
 
 
+@andes_test
 def test_load_step_trajectories_agree(run_pair):
     """Frequency (each GFM and COI) and each GFM's P_e after the 0.2 MW step: ANDES as shipped
     against ours, within REL_F / REL_P of the peak deviation; both settle at the droop frequency."""
@@ -272,17 +242,19 @@ def test_load_step_trajectories_agree(run_pair):
     assert res.freq_gfm_hz[-1] == pytest.approx(f[-1], abs=1e-6)
 
 
+@andes_test
 @pytest.mark.parametrize("name", ["small", "feeder33"])
 def test_event_bracket_is_the_frequency_residual(request, name):
     """ANDES's 1e-4 s event bracket is what is left of the frequency difference: shrunk to
     1e-6 s it falls 20-fold, to 1e-4 of the peak (P_e to 5e-5), two order-2 integrators' level."""
     case = request.getfixturevalue(name)
-    ours = _ours(case)
+    ours = ac.run_ours(case)
     err_p, err_f, err_coi = _relative_errors(case, ours, _andes(case, event_eps_s=1e-6))
     print(f"\n{name}, 1e-6 s bracket: P_e {err_p}, f {err_f}, f COI {err_coi:.3g}")
     assert err_p.max() <= 5e-5 and err_f.max() <= 1e-4 and err_coi <= 1e-4
 
 
+@andes_test
 def test_andes_defaults_are_constant_impedance(feeder33):
     """Why the builder sets PQ.config: under ANDES's defaults (p2p = 0, p2z = 1) the same step,
     connected as a second load, is an impedance and the GFMs take 0.1991 MW, not 0.2003; and
@@ -305,24 +277,14 @@ def test_andes_defaults_are_constant_impedance(feeder33):
     assert np.abs(ss.GENCLS.Pe.v * ss.config.mva - p0).max() < 1e-9
 
 
+@andes_test
 def test_timing_against_andes(feeder33):
     """Wall time of the same 2 s run (0.2 MW step, h = 1 ms) on the feeder: ANDES's TDS.run alone
     against ours, at dt = h = 1 ms (2000 calls) and at the default dt = 10 ms (200 calls, one
-    RK4 step each). Printed for the benchmark (speedup_vs_andes)."""
-    case = feeder33
-    _ours(case, t_end=0.01)  # compiled
-    ours_1 = min(_ours(case)[-1] for _ in range(3))
-    cfg10 = dataclasses.replace(load_config("islanded"), dt_s=0.01)
-    model10 = dataclasses.replace(dyn.build_dynamics(cfg10, dyn.DynamicsParams(),
-                                                     case.model.feeder),
-                                  n_q=np.zeros(case.model.n_gfm))
-    case10 = dataclasses.replace(case, model=model10)
-    ours_10 = min(_ours(case10)[-1] for _ in range(3))
-    start = time.perf_counter()
-    res = _andes(case)
-    total = time.perf_counter() - start
-    print(f"\nANDES TDS.run {res.wall_s:.3f} s (build + power flow + run {total:.3f} s, "
-          f"{len(res.t_s)} points); ours {ours_1 * 1e3:.1f} ms (dt = 1 ms), "
-          f"{ours_10 * 1e3:.1f} ms (dt = 10 ms, default scheme): speedup "
-          f"{res.wall_s / ours_1:.0f}x / {res.wall_s / ours_10:.0f}x")
-    assert ours_10 < res.wall_s
+    RK4 step each), best of 3 each (``ac.timing``, as the benchmark's speedup_vs_andes)."""
+    t = ac.timing(feeder33, repeats=3)
+    print(f"\nANDES TDS.run {t.andes_s:.3f} s (build + power flow {t.andes_build_s:.3f} s, "
+          f"{t.andes_points} points); ours {t.ours_s * 1e3:.1f} ms (dt = 1 ms), "
+          f"{t.ours_default_s * 1e3:.1f} ms (dt = 10 ms, default scheme): speedup "
+          f"{t.andes_s / t.ours_s:.0f}x / {t.andes_s / t.ours_default_s:.0f}x")
+    assert t.ours_default_s < t.andes_s
