@@ -23,6 +23,7 @@ reward, the reward terms, terminated and truncated.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import warnings
 from pathlib import Path
@@ -44,7 +45,8 @@ CASES: dict[str, dict] = {
     "parallel-rate-full-pernode": dict(kind="parallel", steps=300, rate_form=True,
                                        knowledge="full", sigma_per_node=True, phi_max=0.05),
     "parallel-grid": dict(kind="parallel", steps=250, config="grid_connected"),
-    "parallel-links": dict(kind="parallel", steps=250,
+    # two links into DG2: the scenario's f is raised to 2 (f only bounds the links per receiver)
+    "parallel-links": dict(kind="parallel", steps=250, fdi_f=2,
                            compromised_links=[("DG1", "DG2"), ("DG3", "DG2"), ("DG2", "DG4")]),
     "attacker-b4-nextstep": dict(kind="attacker", n=4, steps=250, max_episode_steps=100),
     "attacker-b16-samestep": dict(kind="attacker", n=16, steps=120, max_episode_steps=50,
@@ -69,8 +71,11 @@ def _terms(info: dict) -> np.ndarray:
 
 
 def run_parallel(case: dict) -> dict[str, np.ndarray]:
-    opts = {k: v for k, v in case.items() if k not in ("kind", "steps", "config")}
-    env = rhpc_env.parallel_env(case.get("config", "islanded"), **opts)
+    opts = {k: v for k, v in case.items() if k not in ("kind", "steps", "config", "fdi_f")}
+    cfg = rhpc_env.load_config(case.get("config", "islanded"))
+    if "fdi_f" in case:
+        cfg = cfg.replace(fdi=dataclasses.replace(cfg.fdi, f=case["fdi_f"]))
+    env = rhpc_env.parallel_env(cfg, **opts)
     rng = np.random.default_rng(7)
     obs, _ = env.reset(seed=3)
     rows: dict[str, list] = {"obs": [], "reward": [], "terms": [], "done": []}
