@@ -39,16 +39,23 @@ reported in that frame). The voltages of the unknown buses solve the Z-bus fixed
     V = Z (I_E + I_PCC + conj(S / V)),   Z = Y_aug^-1,   I_E = E / (j X_c) at the GFM buses,
 
 with I_PCC = -Y_aug[:, PCC] V_PCC (0 islanded) and S the constant-power injections, to
-``powerflow.tol_pu`` on the voltage update (the intermediate Runge-Kutta stages to
-``STAGE_TOL_FACTOR`` = 100 times it: their error enters the state through h b_i f, and the floor
-this puts on the trajectory, ~5e-9, is 500x below the integration error at the default h),
-warm-started from the stages before it, extrapolated linearly in time (``_rk_table``). Z is
+``powerflow.tol_pu`` on the voltage update at the end of each step (the solves that only
+feed a derivative, the intermediate Runge-Kutta stages and the step's first solve at the new
+loads, to ``STAGE_TOL_FACTOR`` = 100 times it: their error enters the state through h b_i f;
+the floor this puts on the trajectory, 8e-9 islanded / 9.5e-9 grid-connected on the 2 s load
+step and 1.4e-8 over 30 vector-env steps of changing loads, each against every solve to
+1e-13, is 100x-270x below the integration error at the default h), warm-started from the
+stages before it, extrapolated linearly in time (``_rk_table``). Z is
 applied through the LDL^T factors of Y_aug in a minimum-degree order, which on the radial
 feeder eliminates leaves first and has no fill-in: O(n) per iteration instead of a dense O(n^2)
 product (on a tree one entry per column, its parent's: the loops skip the column pointers).
 A capped GFM adds the correction current I (cap / |I| - 1) inside the same iteration, which
-then converges more slowly (about 20 iterations instead of 3-5). A row whose fixed point fails
-(iteration cap, NaN) stops there and is flagged (``converged``); nothing raises.
+then converges more slowly (about 20 iterations instead of 1-4). A row whose fixed point fails
+(iteration cap, NaN) stops there and is flagged (``converged``); nothing raises. On the
+vector env's rows (bench, 512 rows) a step takes 8.0 iterations per row: 2.05 at the first
+solve (3.8 with it to the full tolerance), 2.0, 1, 1 at the stages, 1.95 at the end, about
+0.25 us each; two rows are solved in lockstep (:func:`_advance`), each row's arithmetic its
+own (a row's trajectory does not depend on its batch or its position in it).
 Frequency reported: islanded the GFMs' centre of inertia, sum_i M_i Delta f_i / sum_i M_i =
 sum_i (P_set - P_m) / sum_i (1 / m_p); grid-connected 0 (the PCC's).
 
@@ -103,7 +110,8 @@ from rhpc_env.grid.powerflow import FeederModel, PowerFlowResult, build_feeder, 
 
 TWO_PI = 2.0 * math.pi
 STAGE_TOL_FACTOR = 100.0
-"""The intermediate stages' network tolerance is this multiple of ``powerflow.tol_pu``."""
+"""The network tolerance of the solves that only feed a derivative (a step's first solve,
+the intermediate stages) is this multiple of ``powerflow.tol_pu``."""
 
 SCHEMES = {  # explicit Runge-Kutta tableaux (a, b, c)
     "heun": ([[0.0, 0.0], [1.0, 0.0]], [0.5, 0.5], [0.0, 1.0]),
@@ -466,104 +474,6 @@ def _run(
                                e, flags[:, :n_gfm], flags[:, n_gfm], its)
 
 
-@numba.njit(cache=True, inline="always")
-def _network(cs, i_fix, v, e, y_c, i_max, gfm_pos, factors, tol, max_iter,
-             y):  # pragma: no cover (compiled)
-    """The Z-bus fixed point V = Z (i_fix + conj(S / V) + limiter corrections), in place on
-    ``v`` (n_s,) from its warm start; ``cs`` = conj(S) of the constant-power injections (pu),
-    ``i_fix`` the Norton currents y_c E plus the infinite bus's. A GFM whose |I| exceeds its cap
-    gets the correction I (cap / |I| - 1), so it injects the capped current. Returns the
-    iterations used, -1 if not converged (iteration cap or NaN).
-
-    Z is applied as forward substitution with L (into ``y``), then 1 / D and the backward
-    substitution with L^T fused with the update: the backward pass writes the new V straight
-    into ``v`` (a bus's L^T row reads only buses after it in the order, already new) and
-    measures the step on the way. ``factors``: (col_ptr, row_idx, l_val, d_inv, parent, l_par);
-    where every column of L has at most one entry (a tree), ``parent`` / ``l_par`` hold it (-1:
-    none) and the loops skip the column pointers (20 % faster); ``parent[0] == -2`` otherwise."""
-    col_ptr, row_idx, l_val, d_inv, parent, l_par = factors
-    n = v.shape[0]
-    tol_sq = tol * tol
-    for it in range(max_iter):
-        for k in range(n):
-            vr, vi = v[k].real, v[k].imag
-            y[k] = i_fix[k] + cs[k] * v[k] * (1.0 / (vr * vr + vi * vi))
-        for g in range(gfm_pos.shape[0]):
-            if i_max[g] < np.inf:
-                i_g = y_c[g] * (e[g] - v[gfm_pos[g]])
-                mag = abs(i_g)
-                if mag > i_max[g]:
-                    y[gfm_pos[g]] += i_g * (i_max[g] / mag - 1.0)
-        if parent[0] == -2:  # general pattern: L by columns
-            for k in range(n):
-                yk = y[k]
-                for p in range(col_ptr[k], col_ptr[k + 1]):
-                    y[row_idx[p]] -= l_val[p] * yk
-        else:  # a tree (radial feeder, no fill-in): one entry per column, its parent's
-            for k in range(n):
-                pk = parent[k]
-                if pk >= 0:
-                    y[pk] -= l_par[k] * y[k]
-        step_sq = 0.0
-        for k in range(n - 1, -1, -1):
-            x = y[k] * d_inv[k]
-            if parent[0] == -2:
-                for p in range(col_ptr[k], col_ptr[k + 1]):
-                    x -= l_val[p] * v[row_idx[p]]
-            elif parent[k] >= 0:
-                x -= l_par[k] * v[parent[k]]
-            d = x - v[k]
-            sq = d.real * d.real + d.imag * d.imag
-            if not sq <= step_sq:  # a NaN is kept
-                step_sq = sq
-            v[k] = x
-        if step_sq < tol_sq:
-            return it + 1
-    return -1
-
-
-@numba.njit(cache=True, inline="always")
-def _stage(x, row, cs_load, v, factors, devices, scalars, work, deriv, tol,
-           limited):  # pragma: no cover (compiled)
-    """One stage of a row: E from the state ``x`` (5, .) = [P_m, Q_m, delta, P, Q], the
-    network to ``tol`` (``v`` in place from its warm start), each GFM's S_e (pu) and the
-    derivatives [dP_m, dQ_m, d delta, dP, dQ] into the rows of ``deriv``; ``limited`` is set
-    where a current cap acts. Returns the iterations (-1: not converged). Arguments are grouped
-    in tuples (inlined: no call cost)."""
-    v0, pset, qset, pc, qc = row
-    i_slack = factors[6]
-    gfm_pos, gfl_pos, y_c, i_max, m_p, n_q = devices
-    tau_f, tau_gfl, ref, sn, max_iter = scalars
-    e, s_e, cs, i_fix, new = work
-    n_gfm, n_gfl = gfm_pos.shape[0], gfl_pos.shape[0]
-    for k in range(v.shape[0]):
-        cs[k] = cs_load[k]
-        i_fix[k] = i_slack[k]
-    for g in range(n_gfl):
-        cs[gfl_pos[g]] += complex(x[3, g], -x[4, g]) / sn
-    for g in range(n_gfm):
-        e[g] = (v0[g] + n_q[g] * (qset[g] - x[1, g])) * complex(math.cos(x[2, g]),
-                                                                  math.sin(x[2, g]))
-        i_fix[gfm_pos[g]] += y_c[g] * e[g]
-    its = _network(cs, i_fix, v, e, y_c, i_max, gfm_pos, factors[:6], tol, max_iter, new)
-    frame = m_p[ref] * (pset[ref] - x[0, ref]) if ref >= 0 else 0.0
-    for g in range(n_gfm):
-        vg = v[gfm_pos[g]]
-        i_g = y_c[g] * (e[g] - vg)
-        mag = abs(i_g)
-        if mag > i_max[g]:
-            i_g *= i_max[g] / mag
-            limited[g] = True
-        s_e[g] = vg * np.conj(i_g)
-        deriv[0, g] = (s_e[g].real * sn - x[0, g]) / tau_f
-        deriv[1, g] = (s_e[g].imag * sn - x[1, g]) / tau_f
-        deriv[2, g] = TWO_PI * (m_p[g] * (pset[g] - x[0, g]) - frame)
-    for g in range(n_gfl):
-        deriv[3, g] = (pc[g] - x[3, g]) / tau_gfl
-        deriv[4, g] = (qc[g] - x[4, g]) / tau_gfl
-    return its
-
-
 @numba.njit(cache=True)
 def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, p_load, q_load, p_set, q_set, v, n_sub, h,
              ci, cf, cc, rk, o_pm, o_qm, o_dl, o_pl, o_ql, o_v, o_e, out,
@@ -572,7 +482,33 @@ def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, p_load, q_load, p_set, q_set, v
     outputs at the end state (module docstring), into the ``o_*`` state arrays, E (``o_e``),
     the packed float outputs ``out`` [vm | va | p_dg | q_dg | p_pcc, q_pcc, p_loss, q_loss,
     f_coi | f_gfm] and ``flags`` [current_limited | converged]. Constants packed by
-    :attr:`DynamicModel.packed`. Returns the most iterations of one solve."""
+    :attr:`DynamicModel.packed`. Returns the most iterations of one solve.
+
+    A row's solves run in one loop (solve 0 at the start state, then stage i of sub-step s),
+    each: the stage's state x = ``xx[xi]`` (5, .) = [P_m, Q_m, delta, P, Q] (0: the sub-step's
+    start, 1: an intermediate stage's), its warm start V = ``vv[i]`` (row S: the state's V),
+    E, the network, each GFM's S_e (pu) and the derivatives into ``kk[i]``. Everything is
+    written out in this one function, every view made before the row loop and arrays only
+    indexed inside it: a view or tuple bound inside the loop (helpers taking grouped or sliced
+    arguments) costs atomic reference-count updates, which took a third of the step.
+
+    Rows go in pairs, slots 0 and 1 of the work arrays (a lone last row pairs with a ghost copy
+    of itself, never written out): each solve's fixed point iterates both slots in one loop,
+    two independent dependency chains along the feeder that the core overlaps (the sweeps are
+    latency-bound; 13 % faster per row than one row at a time). A slot that has converged
+    (or failed at an earlier solve) is frozen, its stores skipped, so each row does exactly
+    the iterations and the arithmetic it would do alone.
+
+    The network: the Z-bus fixed point V = Z (i_fix + conj(S / V) + limiter corrections) from
+    the warm start, ``cs`` = conj(S) of the constant-power injections (pu), ``i_fix`` the Norton
+    currents y_c E plus the infinite bus's. A GFM whose |I| exceeds its cap gets the correction
+    I (cap / |I| - 1), so it injects the capped current. Z is applied as forward substitution
+    with L (into ``y``), then 1 / D and the backward substitution with L^T fused with the
+    update: the backward pass writes the new V straight into ``vv[i]`` (a bus's L^T row reads
+    only buses after it in the order, already new) and measures the step on the way. Where
+    every column of L has at most one entry (a tree), ``parent`` / ``l_par`` hold it (-1:
+    none) and the loops skip the column pointers; ``parent[0] == -2`` otherwise. A solve that
+    reaches the iteration cap or a NaN fails the row (its = -1)."""
     n, nnz, n_gfm, n_gfl, slack, ref, max_iter, n_bus = (ci[0], ci[1], ci[2], ci[3], ci[4],
                                                            ci[5], ci[6], ci[7])
     o = 8
@@ -586,6 +522,7 @@ def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, p_load, q_load, p_set, q_set, v
     gfl_dg, gfl_pos = ci[o:o + n_gfl], ci[o + n_gfl:o + 2 * n_gfl]
     parent = ci[o + 2 * n_gfl:o + 2 * n_gfl + n]
     tau_f, tau_gfl, sn, tol, tol_stage = cf[0], cf[1], cf[2], cf[3], cf[4]
+    inv_sn, inv_tf, inv_tg = 1.0 / sn, 1.0 / tau_f, 1.0 / tau_gfl
     o = 5
     i_max, m_p, n_q = cf[o:o + n_gfm], cf[o + n_gfm:o + 2 * n_gfm], cf[o + 2 * n_gfm:o + 3 * n_gfm]
     o += 3 * n_gfm
@@ -597,133 +534,228 @@ def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, p_load, q_load, p_set, q_set, v
     l_par = cc[nnz + 2 * n + n_bus + n_gfm:nnz + 3 * n + n_bus + n_gfm]
     n_stage = rk.shape[0] - 1
     batch, n_dg = p_load.shape[0], p_set.shape[1]
+    general = parent[0] == -2
+    capped = False
+    for g in range(n_gfm):
+        capped |= i_max[g] < np.inf
 
-    cwork = np.empty((n_stage + 8) * n + 2 * n_gfm, dtype=np.complex128)
-    vst = cwork[:n_stage * n].reshape((n_stage, n))  # V of each stage of the sub-step
-    o = n_stage * n
-    cs_load, vs, v_prev = cwork[o:o + n], cwork[o + n:o + 2 * n], cwork[o + 2 * n:o + 3 * n]
-    cs, i_fix, new = cwork[o + 3 * n:o + 4 * n], cwork[o + 4 * n:o + 5 * n], cwork[
-        o + 5 * n:o + 6 * n]
-    o += 8 * n
-    e, s_e = cwork[o:o + n_gfm], cwork[o + n_gfm:o + 2 * n_gfm]
+    vv = np.ones((2, n_stage + 1, n), dtype=np.complex128)  # [slot, stage]; stage S: state's
+    cs_load = np.zeros((2, n), dtype=np.complex128)
+    v_prev = np.zeros((2, n), dtype=np.complex128)
+    cs, y = np.zeros((2, n), dtype=np.complex128), np.zeros((2, n), dtype=np.complex128)
+    e, s_e = np.zeros((2, n_gfm), dtype=np.complex128), np.zeros((2, n_gfm), dtype=np.complex128)
     width = max(n_gfm, n_gfl)
-    fwork = np.zeros((n_stage + 2) * 5 * width + 2 * n_gfl + 2 * n_gfm)
-    k = fwork[:n_stage * 5 * width].reshape((n_stage, 5, width))
-    x = fwork[n_stage * 5 * width:(n_stage + 1) * 5 * width].reshape((5, width))
-    xs = fwork[(n_stage + 1) * 5 * width:(n_stage + 2) * 5 * width].reshape((5, width))
-    o = (n_stage + 2) * 5 * width
-    pc, qc = fwork[o:o + n_gfl], fwork[o + n_gfl:o + 2 * n_gfl]
-    pset, qset = fwork[o + 2 * n_gfl:o + 2 * n_gfl + n_gfm], fwork[
-        o + 2 * n_gfl + n_gfm:o + 2 * n_gfl + 2 * n_gfm]
-    factors = (col_ptr, row_idx, l_val, d_inv, parent, l_par, i_slack)
-    devices = (gfm_pos, gfl_pos, y_c, i_max, m_p, n_q)
-    scalars = (tau_f, tau_gfl, ref, sn, max_iter)
-    work = (e, s_e, cs, i_fix, new)
+    kk = np.zeros((2, n_stage + 1, 5, width))
+    xx = np.zeros((2, 2, 5, width))
+    pc, qc = np.zeros((2, n_gfl)), np.zeros((2, n_gfl))
+    pset, qset = np.zeros((2, n_gfm)), np.zeros((2, n_gfm))
+    lim = np.zeros((2, n_gfm), dtype=np.bool_)
+    itr = np.zeros(2, dtype=np.int64)
+    n_solve = 1 + n_sub * n_stage
     most = 0
-    for b in range(batch):
-        for j in range(n):
-            bus = solve_bus[j]
-            cs_load[j] = complex(-p_load[b, bus], q_load[b, bus]) / sn
-            vs[j] = v[b, bus]
-        for g in range(n_gfl):
-            pc[g] = min(max(p_set[b, gfl_dg[g]], p_lo[g]), p_hi[g])
-            qc[g] = min(max(q_set[b, gfl_dg[g]], q_lo[g]), q_hi[g])
-            x[3, g], x[4, g] = p_gfl[b, g], q_gfl[b, g]
-        for g in range(n_gfm):
-            pset[g], qset[g] = p_set[b, gfm_dg[g]], q_set[b, gfm_dg[g]]
-            x[0, g], x[1, g], x[2, g] = p_m[b, g], q_m[b, g], delta[b, g]
-            flags[b, g] = False
-        row = (v_0[b], pset, qset, pc, qc)
-        limited = flags[b, :n_gfm]
-        its = _stage(x, row, cs_load, vs, factors, devices, scalars, work, k[0], tol, limited)
-        most = max(most, its)
-        for sub in range(n_sub):
-            if its < 0:
-                break
+    for b0 in range(0, batch, 2):
+        for r in range(2):  # slot 1 of a lone last row: a ghost copy of it, never written out
+            b = min(b0 + r, batch - 1)
             for j in range(n):
-                vst[0, j] = vs[j]
-            for i in range(1, n_stage + 1):  # stages 1 .. S-1, then the end state (i = S)
-                for r in range(5):
-                    for g in range(n_gfm if r < 3 else n_gfl):
-                        acc = 0.0
-                        for m in range(i):
-                            acc += rk[i, m] * k[m, r, g]
-                        xs[r, g] = x[r, g] + h * acc
-                # warm start: from V of stage j1, extrapolated in time along j1 - j2
-                j1, j2, w = int(rk[i, n_stage]), int(rk[i, n_stage + 1]), rk[i, n_stage + 2]
-                vi = vs if i == n_stage else vst[i]
-                if j2 == -1 and sub == 0:
-                    j2 = -2  # no earlier sub-step at these inputs
-                for j in range(n):
-                    base = vst[j1, j]
-                    if j2 == -2:
-                        vi[j] = base
-                    else:
-                        vi[j] = base + w * (base - (v_prev[j] if j2 == -1 else vst[j2, j]))
-                if i == n_stage:
+                bus = solve_bus[j]
+                cs_load[r, j] = complex(-p_load[b, bus] * inv_sn, q_load[b, bus] * inv_sn)
+                vv[r, n_stage, j] = v[b, bus]
+            for g in range(n_gfl):
+                pc[r, g] = min(max(p_set[b, gfl_dg[g]], p_lo[g]), p_hi[g])
+                qc[r, g] = min(max(q_set[b, gfl_dg[g]], q_lo[g]), q_hi[g])
+                xx[r, 0, 3, g], xx[r, 0, 4, g] = p_gfl[b, g], q_gfl[b, g]
+            for g in range(n_gfm):
+                pset[r, g], qset[r, g] = p_set[b, gfm_dg[g]], q_set[b, gfm_dg[g]]
+                xx[r, 0, 0, g], xx[r, 0, 1, g], xx[r, 0, 2, g] = p_m[b, g], q_m[b, g], delta[b, g]
+                lim[r, g] = False
+            itr[r] = 0
+        for t in range(n_solve):
+            # solve 0: the start state into vv[S], a stage like the others when a step follows
+            i, xi, ki, tl, sub = n_stage, 0, 0, tol_stage if n_sub > 0 else tol, 0
+            if t > 0:
+                sub, i = (t - 1) // n_stage, (t - 1) % n_stage + 1
+                xi, ki, tl = (0, 0, tol) if i == n_stage else (1, i, tol_stage)
+            for r in range(2):
+                if itr[r] < 0:
+                    continue  # failed at an earlier solve: frozen there
+                if t > 0:
+                    if i == 1:
+                        for j in range(n):
+                            vv[r, 0, j] = vv[r, n_stage, j]
+                    for q in range(5):
+                        for g in range(n_gfm if q < 3 else n_gfl):
+                            acc = 0.0
+                            for m in range(i):
+                                acc += rk[i, m] * kk[r, m, q, g]
+                            xx[r, 1, q, g] = xx[r, 0, q, g] + h * acc
+                    # warm start: from V of stage j1, extrapolated in time along j1 - j2
+                    j1, j2, w = int(rk[i, n_stage]), int(rk[i, n_stage + 1]), rk[i, n_stage + 2]
+                    if j2 == -1 and sub == 0:
+                        j2 = -2  # no earlier sub-step at these inputs
                     for j in range(n):
-                        v_prev[j] = vst[0, j]
-                    for r in range(5):
-                        for g in range(n_gfm if r < 3 else n_gfl):
-                            x[r, g] = xs[r, g]
-                    its = _stage(x, row, cs_load, vs, factors, devices, scalars, work, k[0],
-                                 tol, limited)
-                else:
-                    its = _stage(xs, row, cs_load, vi, factors, devices, scalars, work, k[i],
-                                 tol_stage, limited)
-                most = max(most, its)
-                if its < 0:
+                        base = vv[r, j1, j]
+                        if j2 == -2:
+                            vv[r, i, j] = base
+                        else:
+                            vv[r, i, j] = base + w * (
+                                base - (v_prev[r, j] if j2 == -1 else vv[r, j2, j]))
+                    if i == n_stage:
+                        for j in range(n):
+                            v_prev[r, j] = vv[r, 0, j]
+                        for q in range(5):
+                            for g in range(n_gfm if q < 3 else n_gfl):
+                                xx[r, 0, q, g] = xx[r, 1, q, g]
+                # the stage's injections: conj(S) of loads and GFLs, E of the GFMs
+                for j in range(n):
+                    cs[r, j] = cs_load[r, j]
+                for g in range(n_gfl):
+                    cs[r, gfl_pos[g]] += complex(xx[r, xi, 3, g] * inv_sn,
+                                                 -xx[r, xi, 4, g] * inv_sn)
+                for g in range(n_gfm):
+                    mag = v_0[min(b0 + r, batch - 1), g] + n_q[g] * (qset[r, g]
+                                                                     - xx[r, xi, 1, g])
+                    e[r, g] = complex(mag * math.cos(xx[r, xi, 2, g]),
+                                      mag * math.sin(xx[r, xi, 2, g]))
+            # the network of both slots in lockstep (independent chains: instruction-level
+            # parallelism); a converged or failed slot is frozen (its stores skipped)
+            tol_sq = tl * tl
+            done0, done1 = itr[0] < 0, itr[1] < 0
+            its0 = its1 = -1
+            for it in range(max_iter):
+                if done0 and done1:
                     break
-        flags[b, n_gfm] = its >= 0
-        for j in range(n):
-            o_v[b, solve_bus[j]] = vs[j]
-        if slack >= 0:
-            o_v[b, slack] = v[b, slack]
-        for g in range(n_gfm):
-            o_e[b, g] = e[g]
-            o_pm[b, g], o_qm[b, g], o_dl[b, g] = x[0, g], x[1, g], x[2, g]
-        for g in range(n_gfl):
-            o_pl[b, g], o_ql[b, g] = x[3, g], x[4, g]
-        _row_outputs(out[b], o_v[b], slack, y_slack, p_load[b], q_load[b], gfm_dg, gfl_dg, s_e,
-                     o_pl[b], o_ql[b], m_p, pset, o_pm[b], ref, sn, n_dg)
+                for j in range(n):
+                    va, vb = vv[0, i, j], vv[1, i, j]
+                    y[0, j] = i_slack[j] + cs[0, j] * va * (1.0 / (va.real * va.real
+                                                                    + va.imag * va.imag))
+                    y[1, j] = i_slack[j] + cs[1, j] * vb * (1.0 / (vb.real * vb.real
+                                                                    + vb.imag * vb.imag))
+                for g in range(n_gfm):
+                    k = gfm_pos[g]
+                    for r in range(2):
+                        i_e = y_c[g] * e[r, g]
+                        y[r, k] += i_e
+                        if capped and i_max[g] < np.inf:
+                            i_g = i_e - y_c[g] * vv[r, i, k]
+                            mag = abs(i_g)
+                            if mag > i_max[g]:
+                                y[r, k] += i_g * (i_max[g] / mag - 1.0)
+                if general:
+                    for j in range(n):
+                        ya, yb = y[0, j], y[1, j]
+                        for p in range(col_ptr[j], col_ptr[j + 1]):
+                            y[0, row_idx[p]] -= l_val[p] * ya
+                            y[1, row_idx[p]] -= l_val[p] * yb
+                else:
+                    for j in range(n):
+                        pj = parent[j]
+                        if pj >= 0:
+                            y[0, pj] -= l_par[j] * y[0, j]
+                            y[1, pj] -= l_par[j] * y[1, j]
+                sq0 = sq1 = 0.0
+                for j in range(n - 1, -1, -1):
+                    xa, xb = y[0, j] * d_inv[j], y[1, j] * d_inv[j]
+                    if general:
+                        for p in range(col_ptr[j], col_ptr[j + 1]):
+                            xa -= l_val[p] * vv[0, i, row_idx[p]]
+                            xb -= l_val[p] * vv[1, i, row_idx[p]]
+                    elif parent[j] >= 0:
+                        xa -= l_par[j] * vv[0, i, parent[j]]
+                        xb -= l_par[j] * vv[1, i, parent[j]]
+                    da, db = xa - vv[0, i, j], xb - vv[1, i, j]
+                    sa = da.real * da.real + da.imag * da.imag
+                    sb = db.real * db.real + db.imag * db.imag
+                    if not sa <= sq0:  # a NaN is kept
+                        sq0 = sa
+                    if not sb <= sq1:
+                        sq1 = sb
+                    if not done0:
+                        vv[0, i, j] = xa
+                    if not done1:
+                        vv[1, i, j] = xb
+                if not done0 and sq0 < tol_sq:
+                    done0, its0 = True, it + 1
+                if not done1 and sq1 < tol_sq:
+                    done1, its1 = True, it + 1
+            for r in range(2):
+                if itr[r] < 0:
+                    continue
+                itr[r] = its0 if r == 0 else its1
+                frame = m_p[ref] * (pset[r, ref] - xx[r, xi, 0, ref]) if ref >= 0 else 0.0
+                for g in range(n_gfm):
+                    vg = vv[r, i, gfm_pos[g]]
+                    i_g = y_c[g] * (e[r, g] - vg)
+                    if capped:
+                        mag = abs(i_g)
+                        if mag > i_max[g]:
+                            i_g *= i_max[g] / mag
+                            lim[r, g] = True
+                    s_e[r, g] = vg * np.conj(i_g)
+                    kk[r, ki, 0, g] = (s_e[r, g].real * sn - xx[r, xi, 0, g]) * inv_tf
+                    kk[r, ki, 1, g] = (s_e[r, g].imag * sn - xx[r, xi, 1, g]) * inv_tf
+                    kk[r, ki, 2, g] = TWO_PI * (m_p[g] * (pset[r, g] - xx[r, xi, 0, g]) - frame)
+                for g in range(n_gfl):
+                    kk[r, ki, 3, g] = (pc[r, g] - xx[r, xi, 3, g]) * inv_tg
+                    kk[r, ki, 4, g] = (qc[r, g] - xx[r, xi, 4, g]) * inv_tg
+                if r + b0 < batch:
+                    most = max(most, itr[r])
+            if itr[0] < 0 and itr[1] < 0:
+                break
+        for r in range(min(2, batch - b0)):
+            b = b0 + r
+            flags[b, n_gfm] = itr[r] >= 0
+            for j in range(n):
+                o_v[b, solve_bus[j]] = vv[r, n_stage, j]
+            if slack >= 0:
+                o_v[b, slack] = v[b, slack]
+            for g in range(n_gfm):
+                flags[b, g] = lim[r, g]
+                o_e[b, g] = e[r, g]
+                o_pm[b, g], o_qm[b, g], o_dl[b, g] = xx[r, 0, 0, g], xx[r, 0, 1, g], xx[
+                    r, 0, 2, g]
+            for g in range(n_gfl):
+                o_pl[b, g], o_ql[b, g] = xx[r, 0, 3, g], xx[r, 0, 4, g]
+            _row_outputs(out, b, o_v, slack, y_slack, p_load, q_load, gfm_dg, gfl_dg, s_e, r,
+                         o_pl, o_ql, m_p, pset, o_pm, ref, sn, n_dg)
     return most
 
 
 @numba.njit(cache=True, inline="always")
-def _row_outputs(out, v, slack, y_slack, p_load, q_load, gfm_dg, gfl_dg, s_e, pl, ql, m_p, pset,
-                 pm, ref, sn, n_dg):  # pragma: no cover (compiled)
-    """One row's packed outputs (layout in :func:`_advance`) from its solved network."""
-    n_bus, n_gfm = v.shape[0], gfm_dg.shape[0]
+def _row_outputs(out, b, v, slack, y_slack, p_load, q_load, gfm_dg, gfl_dg, s_e, r, pl, ql,
+                 m_p, pset, pm, ref, sn, n_dg):  # pragma: no cover (compiled)
+    """Row ``b``'s packed outputs (layout in :func:`_advance`) from its solved network."""
+    n_bus, n_gfm = v.shape[1], gfm_dg.shape[0]
     base = 2 * n_bus + 2 * n_dg
     for j in range(n_bus):
-        out[j] = abs(v[j])
-        out[n_bus + j] = math.degrees(math.atan2(v[j].imag, v[j].real))
-    out[base] = out[base + 1] = out[base + 4] = 0.0
+        vj = v[b, j]
+        out[b, j] = abs(vj)
+        out[b, n_bus + j] = math.degrees(math.atan2(vj.imag, vj.real))
+    out[b, base] = out[b, base + 1] = out[b, base + 4] = 0.0
     if slack >= 0:
         i_s = 0j
         for j in range(n_bus):
-            i_s += y_slack[j] * v[j]
-        s_s = v[slack] * np.conj(i_s) * sn
-        out[base] = s_s.real + p_load[slack]
-        out[base + 1] = s_s.imag + q_load[slack]
+            i_s += y_slack[j] * v[b, j]
+        s_s = v[b, slack] * np.conj(i_s) * sn
+        out[b, base] = s_s.real + p_load[b, slack]
+        out[b, base + 1] = s_s.imag + q_load[b, slack]
     for g in range(n_gfm):
-        out[2 * n_bus + gfm_dg[g]] = s_e[g].real * sn
-        out[2 * n_bus + n_dg + gfm_dg[g]] = s_e[g].imag * sn
+        out[b, 2 * n_bus + gfm_dg[g]] = s_e[r, g].real * sn
+        out[b, 2 * n_bus + n_dg + gfm_dg[g]] = s_e[r, g].imag * sn
     for g in range(gfl_dg.shape[0]):
-        out[2 * n_bus + gfl_dg[g]] = pl[g]
-        out[2 * n_bus + n_dg + gfl_dg[g]] = ql[g]
-    loss_p, loss_q = out[base], out[base + 1]
+        out[b, 2 * n_bus + gfl_dg[g]] = pl[b, g]
+        out[b, 2 * n_bus + n_dg + gfl_dg[g]] = ql[b, g]
+    loss_p, loss_q = out[b, base], out[b, base + 1]
     for i in range(n_dg):
-        loss_p += out[2 * n_bus + i]
-        loss_q += out[2 * n_bus + n_dg + i]
+        loss_p += out[b, 2 * n_bus + i]
+        loss_q += out[b, 2 * n_bus + n_dg + i]
     for j in range(n_bus):
-        loss_p -= p_load[j]
-        loss_q -= q_load[j]
-    out[base + 2], out[base + 3] = loss_p, loss_q
+        loss_p -= p_load[b, j]
+        loss_q -= q_load[b, j]
+    out[b, base + 2], out[b, base + 3] = loss_p, loss_q
     inv_mp_sum = 0.0
     for g in range(n_gfm):
         inv_mp_sum += 1.0 / m_p[g]
     for g in range(n_gfm):
-        out[base + 5 + g] = m_p[g] * (pset[g] - pm[g])
+        out[b, base + 5 + g] = m_p[g] * (pset[r, g] - pm[b, g])
         if ref >= 0:
-            out[base + 4] += (pset[g] - pm[g]) / inv_mp_sum
+            out[b, base + 4] += (pset[r, g] - pm[b, g]) / inv_mp_sum
