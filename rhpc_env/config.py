@@ -583,7 +583,7 @@ def _validate_cyber(cfg: ScenarioConfig) -> None:
            f"allowed range is [0, f = {fdi.f}], got {fdi.per_node}")
     _check_nonnegative(fdi.start_s, "fdi.start_s")
     if fdi.attack is not None and Path(fdi.attack).suffix not in (".yaml", ".yml"):
-        packaged = sorted(p.stem for p in (config_dir() / "attacks").glob("*.yaml"))
+        packaged = packaged_names("attacks")
         _check(fdi.attack in packaged, "fdi.attack",
                f"unknown attack {fdi.attack!r}; packaged attacks are {packaged} (or give a path "
                "to a YAML file)")
@@ -656,6 +656,11 @@ def scenario_from_dict(data: Any) -> ScenarioConfig:
     return cfg
 
 
+def packaged_names(subdir: str = "") -> list[str]:
+    """The names (file stems) of the packaged YAML files in ``configs/<subdir>``, sorted."""
+    return sorted(p.stem for p in (config_dir() / subdir).glob("*.yaml"))
+
+
 def resolve_path(name_or_path: str | Path, subdir: str = "") -> Path:
     """A packaged config name (``"islanded"``) or a path to a YAML file."""
     path = Path(name_or_path)
@@ -665,8 +670,8 @@ def resolve_path(name_or_path: str | Path, subdir: str = "") -> Path:
         return path
     packaged = config_dir() / subdir / f"{name_or_path}.yaml"
     if not packaged.is_file():
-        names = sorted(p.stem for p in (config_dir() / subdir).glob("*.yaml"))
-        raise ConfigError(f"unknown config {str(name_or_path)!r}; packaged names are {names}")
+        raise ConfigError(f"unknown config {str(name_or_path)!r}; packaged names are "
+                          f"{packaged_names(subdir)}")
     return packaged
 
 

@@ -54,6 +54,7 @@ from rhpc_env.config import (
     ScenarioConfig,
     build_dataclass,
     config_dir,
+    packaged_names,
     read_yaml,
     resolve_path,
 )
@@ -164,10 +165,9 @@ def load_attack(name_or_path: str | Path) -> AttackConfig:
 
 def list_attacks() -> list[str]:
     """Names of the packaged attacks in ``configs/attacks/``, sorted; none is a broken install."""
-    folder = config_dir() / "attacks"
-    names = sorted(p.stem for p in folder.glob("*.yaml"))
+    names = packaged_names("attacks")
     if not names:
-        raise ConfigError(f"no packaged attacks in {folder}; reinstall rhpc-env")
+        raise ConfigError(f"no packaged attacks in {config_dir() / 'attacks'}; reinstall rhpc-env")
     return names
 
 
