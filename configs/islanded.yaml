@@ -2,7 +2,7 @@
 # The forecast load is scaled (load_scale) so that the table setpoints balance it plus losses.
 mode: islanded
 dt_s: 0.01
-episode_steps: 600
+episode_steps: 800
 min_base: 0.01
 reference_gfm: DG1
 network:
@@ -32,9 +32,10 @@ load:
 powerflow:
   tol_pu: 1.0e-9
   max_iter: 60
-# physics: not named here, so the default (quasi_static: one power flow per step). Set
-# `physics: dynamic` for the RMS model of DESIGN.md 2b (GFM droop/VSM with power filter, GFL lag),
-# whose parameters follow; under it control.gfl_lag_s must be 0 (the GFL lag is tau_gfl_s).
+# The RMS model of DESIGN.md 2b (GFM droop/VSM with power filter, GFL lag), with the parameters
+# below; `physics: quasi_static` gives one power flow per step instead (the GFMs share a mismatch
+# at once). Under dynamic, control.gfl_lag_s must be 0 (the GFL lag is tau_gfl_s).
+physics: dynamic
 dynamics:
   tau_f_s: 0.05
   tau_gfl_s: 0.1

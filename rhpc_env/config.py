@@ -165,6 +165,12 @@ class ControlConfig:
     pinned GFMs (``pinned``: DG names, default every GFM). ``boundary_tol`` is the activation's
     tolerance for "on the boundary of X_j". ``predictor`` fills lost packets. ``gfl_lag_s`` is an
     optional first-order lag of the GFL output (0: output = clipped setpoint).
+
+    ``gfl_x`` (``physics: dynamic`` only): what a GFL's x is, ``commanded`` (default, DESIGN.md
+    2b: its commanded increment s, so the traditional rule's integrator error closes on its own
+    state and its wind-up stops at the neighbours' value) or ``measured`` (its lagged, clipped
+    output's increment, the quasi-static model's x: the traditional rule's error against a
+    saturated output never closes and its setpoint winds up without bound).
     """
 
     protocol: Literal["rhpc", "traditional", "wmsr", "median"] = "rhpc"
@@ -175,6 +181,7 @@ class ControlConfig:
     wmsr_f: int = 1
     predictor: Literal["hold", "lstm"] = "lstm"
     gfl_lag_s: float = 0.0
+    gfl_x: Literal["commanded", "measured"] = "commanded"
     attention: AttentionConfig = field(default_factory=AttentionConfig)
 
 
@@ -322,19 +329,25 @@ def _check_range(value: object, path: str, upper: float) -> None:
 class ScenarioConfig:
     """A whole scenario: operating mode, time base, network, DGs, dispatch, load and solver.
 
-    ``physics``: ``quasi_static`` (one power flow per step, GFMs sharing the mismatch by droop;
-    DESIGN.md 2) or ``dynamic`` (the RMS model of DESIGN.md 2b with the ``dynamics`` section,
-    integrated inside each step). Under ``dynamic`` the GFL lag is ``dynamics.tau_gfl_s`` and
-    ``control.gfl_lag_s`` (the quasi-static model's optional lag) must be 0.
+    ``physics``: ``dynamic`` (the default: the RMS model of DESIGN.md 2b with the ``dynamics``
+    section, integrated inside each step) or ``quasi_static`` (one power flow per step, GFMs
+    sharing the mismatch by droop at once; DESIGN.md 2). Under ``dynamic`` the GFL lag is
+    ``dynamics.tau_gfl_s`` and ``control.gfl_lag_s`` (the quasi-static model's optional lag) must
+    be 0.
+
+    ``episode_steps``: default 800 (8 s at dt = 10 ms). The packaged load ramps end at 4.5 s and
+    under either physics and either protocol the sharing has settled by 5 s (all-DG P band below
+    1e-3, measured), so an episode holds the attack from 2 s, the saturation, the load's return,
+    the recovery and 3 s of settled tail, six times the 0.5 s window that scores recovery.
     """
 
     mode: Literal["islanded", "grid_connected"]
     dgs: tuple[DGConfig, ...]
     dt_s: float = 0.01
-    episode_steps: int = 600
+    episode_steps: int = 800
     reference_gfm: str | None = None
     min_base: float = 0.01
-    physics: Physics = "quasi_static"  # the default physics: flipping it is this one line
+    physics: Physics = "dynamic"
     dynamics: DynamicsParams = field(default_factory=DynamicsParams)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     tertiary: TertiaryConfig = field(default_factory=TertiaryConfig)
@@ -539,6 +552,8 @@ def _validate_control(cfg: ScenarioConfig) -> None:
            f"allowed range is (0, 0.1), got {ctl.boundary_tol}")
     _check(ctl.wmsr_f >= 0, "control.wmsr_f", f"must be >= 0, got {ctl.wmsr_f}")
     _check_nonnegative(ctl.gfl_lag_s, "control.gfl_lag_s")
+    _check(ctl.gfl_x in ("commanded", "measured"), "control.gfl_x",
+           f"allowed values are 'commanded', 'measured', got {ctl.gfl_x!r}")
     gfm = [dg.name for dg in cfg.dgs if dg.kind == "gfm"]
     for i, name in enumerate(ctl.pinned or ()):
         _check(name in gfm, f"control.pinned[{i}]", f"must name a GFM unit, one of {gfm}")

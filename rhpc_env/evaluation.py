@@ -170,7 +170,9 @@ def evaluate(
         cfg = cfg.replace(episode_steps=int(episode_steps))
     opts = model_options(options or EnvOptions(), matchup.attacker_model, matchup.defender_model)
     opts = dataclasses.replace(opts, twin=True)
-    core = RHPCCore(cfg, len(seeds), learners=("attacker", "defender"), options=opts)
+    # the attacker slot plays every attacker, "none" included: only a real one needs a step
+    core = RHPCCore(cfg, len(seeds), learners=("attacker", "defender"), options=opts,
+                    attack_window=matchup.attacker != "none")
     attacker = _policy(core, "attacker", matchup.attacker, matchup.attacker_model)
     defender = _policy(core, "defender", matchup.defender, matchup.defender_model)
     for policy in (attacker, defender):

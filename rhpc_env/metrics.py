@@ -177,6 +177,21 @@ def frequency_deviation(
     return peak, rms
 
 
+def rocof(freq: np.ndarray, dt_s: float, mask: np.ndarray | None = None) -> np.ndarray:
+    """(B,) the largest |rate of change of frequency| (Hz/s) over masked steps.
+
+    ``freq`` (B, T) or (B, T, G) in Hz, sampled every ``dt_s``: the rate at step k is
+    (f(k) - f(k - 1)) / dt_s (a backward difference, so masked step 0 has none), the largest over
+    the last axis' units when there is one. NaN when no step with a rate is masked.
+    """
+    f = np.asarray(freq, dtype=float)
+    rate = np.abs(np.diff(f, axis=1)) / dt_s
+    if rate.ndim == 3:
+        rate = rate.max(axis=2)
+    valid = _mask_bt(mask, f.shape[0], f.shape[1])[:, 1:]
+    return _reduce_steps(rate, valid, "max")
+
+
 def gfl_limit_violations(
     y: np.ndarray,
     lo: np.ndarray,
@@ -296,6 +311,7 @@ __all__ = [
     "mean_spread",
     "recovery_overshoot",
     "reference_tracking_error",
+    "rocof",
     "spread",
     "time_mask",
     "time_to_detect",

@@ -20,8 +20,9 @@ One step k -> k + 1 (``../shared/DESIGN.md`` sections 2-4, the paper's Algorithm
 5. the physics at the load of step k + 1 gives the measured x(k+1): under ``physics:
    quasi_static`` one power flow (DESIGN.md 2); under ``physics: dynamic`` the RMS model of
    :mod:`rhpc_env.grid.dynamics` integrated over the step (DESIGN.md 2b), whose GFLs lag their
-   commands inside it. There a GFL's x is its commanded increment s and a GFM's x its filtered
-   measured increment (P_m - P_DG) / |P_DG| (the same for Q).
+   commands inside it. There a GFL's x is its commanded increment s (``control.gfl_x:
+   measured``: its output's) and a GFM's x its filtered measured increment (P_m - P_DG) / |P_DG|
+   (the same for Q).
 
 All randomness of an episode (load fluctuation, delays, losses, compromised links, attack draws)
 is drawn at reset from the member's own generator, so a member's trajectory does not depend on
@@ -411,7 +412,8 @@ def _advance(k, alive, converged, p_dg, q_dg, p_pcc, q_pcc, v_next, p_base, q_ba
     """Steps 4-5's bookkeeping: the SCADA reference ref(k+1) (eq. ref_update, from x(k)), the
     activation flags of s(k+1), k + 1, and where the member's power flow converged (and all
     before did) the measured x(k+1), x_pcc and voltages and the new s and ref; elsewhere the old
-    ones. With ``commanded`` (physics: dynamic) a GFL's x(k+1) is its s(k+1). Also returns |N0|
+    ones. With ``commanded`` (physics: dynamic, control.gfl_x commanded) a GFL's x(k+1) is its
+    s(k+1). Also returns |N0|
     (the reference needs a pinned GFM)."""
     b = k.shape[0]
     ok = np.empty(b, dtype=np.bool_)
@@ -645,7 +647,7 @@ def step(
         float(plan.q_pcc_mvar), params.pcc_usable, params.pcc_base, state.x, state.s, s_next,
         state.ref, state.x_pcc, a_pcc, protocol.pinned, state.v,
         protocol.kind != "traditional", protocol.lo, protocol.hi, protocol.boundary_tol,
-        protocol.is_gfm, model is not None)
+        protocol.is_gfm, model is not None and params.cfg.control.gfl_x == "commanded")
     if n0 == 0:
         reference_update(state.x, state.x_pcc, a_pcc, protocol.pinned)  # raises: N0 is empty
     if dyn_state is not None and not ok.all():  # a failed row keeps its last good state

@@ -28,7 +28,7 @@ from rhpc_env.config import ScenarioConfig, load_config
 
 SAT_TOL_MW = 1e-6
 RECOVERY_T_S = 4.0
-END_WINDOW_S = (5.5, None)  # the last half second: has the sharing recovered after the ramps?
+END_WINDOW_S = 0.5  # the episode's last half second: has the sharing recovered after the ramps?
 PAPER_ATTACK = "exponential"
 
 
@@ -63,7 +63,8 @@ class CaseRun:
     q_pcc_mvar: np.ndarray
     load_p_mw: np.ndarray  # (B, T + 1) total load fluctuation
     load_q_mvar: np.ndarray
-    freq_hz: np.ndarray  # (B, T + 1)
+    freq_hz: np.ndarray  # (B, T + 1) the system's deviation (COI islanded, 0 at the PCC)
+    freq_gfm_hz: np.ndarray  # (B, T + 1, G) each GFM's deviation (quasi-static: the system's)
     alarms: np.ndarray  # (B, T + 1, N, N) any detector
     alarms_by: dict[str, np.ndarray]  # per detector (B, T + 1, N, N)
     weights: np.ndarray  # (B, T + 1, N, N) attention weights (softmax over all neighbours)
@@ -80,8 +81,22 @@ class CaseRun:
         return np.stack([at_p, at_q], axis=-1) & ~self.params.feeder.is_gfm[:, None]
 
     @property
+    def load_drop_s(self) -> float:
+        """When the load starts to fall: the end of the ramp's last breakpoint at its peak P
+        (grid-connected 4.0 s, islanded 3.5 s; NaN for a profile without ramp)."""
+        return load_drop_s(self.cfg)
+
+    @property
     def attack_start(self) -> int:
         return int(round(self.cfg.fdi.start_s / self.cfg.dt_s))
+
+
+def load_drop_s(cfg: ScenarioConfig) -> float:
+    """The time (s) of the ramp's last breakpoint at its largest Delta P_L (NaN without ramp)."""
+    if "ramp" not in cfg.load.profile:
+        return float("nan")
+    points = np.asarray(cfg.load.ramp.points, dtype=float)
+    return float(points[np.flatnonzero(points[:, 1] == points[:, 1].max())[-1], 0])
 
 
 def run_case(
@@ -93,8 +108,9 @@ def run_case(
     state = sim.reset(params, sim.rngs_from_seeds(seeds))
     batch, n = len(seeds), cfg.n_dg
     rec: dict[str, list] = {k: [] for k in (
-        "x", "s", "ref", "p", "q", "pc", "qc", "pp", "qp", "f", "alarms", "chi2", "cusum",
+        "x", "s", "ref", "p", "q", "pc", "qc", "pp", "qp", "f", "fg", "alarms", "chi2", "cusum",
         "attention", "w")}
+    n_gfm = int(params.feeder.is_gfm.sum())
     no_links = np.zeros((batch, n, n), dtype=bool)
 
     def record(st: sim.SimState, info: sim.StepInfo | None) -> None:
@@ -109,6 +125,8 @@ def run_case(
         rec["pp"].append(g.p_pcc_mw)
         rec["qp"].append(g.q_pcc_mvar)
         rec["f"].append(g.freq_dev_hz)
+        rec["fg"].append(np.repeat(g.freq_dev_hz[:, None], n_gfm, axis=1) if st.dyn_out is None
+                         else st.dyn_out.freq_gfm_hz)
         for kind in ("chi2", "cusum", "attention"):
             rec[kind].append(no_links if info is None else info.alarms[kind])
         rec["alarms"].append(no_links if info is None else info.alarms["any"])
@@ -127,7 +145,7 @@ def run_case(
         p_cmd_mw=arr["pc"], q_cmd_mvar=arr["qc"],
         p_pcc_mw=arr["pp"], q_pcc_mvar=arr["qp"],
         load_p_mw=state.load_path[:, :, 0], load_q_mvar=state.load_path[:, :, 1],
-        freq_hz=arr["f"], alarms=arr["alarms"],
+        freq_hz=arr["f"], freq_gfm_hz=arr["fg"], alarms=arr["alarms"],
         alarms_by={k: arr[k] for k in ("chi2", "cusum", "attention")}, weights=arr["w"],
         compromised=state.compromised, alive=state.alive,
     )
@@ -138,19 +156,23 @@ def case_metrics(run: CaseRun) -> dict[str, np.ndarray]:
     active = ~run.saturated
     is_gfm = run.params.feeder.is_gfm
     gfl = ~is_gfm
+    drop = run.load_drop_s
+    after_drop = metrics.time_mask(run.t, drop if np.isfinite(drop) else None)
     out = {
         "band_p_active": metrics.error_band(run.x, active, dim=0),
         "band_q_active": metrics.error_band(run.x, active, dim=1),
         "band_p_all": metrics.error_band(run.x, None, dim=0),
         "band_q_all": metrics.error_band(run.x, None, dim=1),
         "band_p_all_end": metrics.error_band(
-            run.x, None, dim=0, mask=metrics.time_mask(run.t, END_WINDOW_S[0], END_WINDOW_S[1])),
+            run.x, None, dim=0, mask=metrics.time_mask(run.t, run.t[-1] - END_WINDOW_S)),
         "tracking_error": metrics.reference_tracking_error(run.x, run.ref, active),
         "gfm_sync_p": metrics.gfm_sync_error(run.x, is_gfm, dim=0),
         "gfm_sync_q": metrics.gfm_sync_error(run.x, is_gfm, dim=1),
         "overshoot_mw": metrics.recovery_overshoot(
             run.p_mw[..., is_gfm].sum(-1) + run.p_pcc_mw, run.t, t_recover=RECOVERY_T_S),
         "freq_dev_max_hz": metrics.frequency_deviation(run.freq_hz)[0],
+        "gfm_freq_dev_max_hz": np.abs(run.freq_gfm_hz).max(axis=(1, 2)),
+        "rocof_hz_per_s": metrics.rocof(run.freq_gfm_hz, run.cfg.dt_s),
         "gfl_state_max": np.abs(run.s[..., gfl, 0]).max(axis=(1, 2)),
         "gfl_state_violations": metrics.gfl_limit_violations(
             run.s, run.params.protocol.lo, run.params.protocol.hi, gfl, tol=1e-9),
@@ -160,6 +182,8 @@ def case_metrics(run: CaseRun) -> dict[str, np.ndarray]:
             np.stack([run.params.p_lim[:, 1], run.params.q_lim[:, 1]], -1), gfl, tol=1e-9),
         "gfm_p_min_mw": run.p_mw[..., is_gfm].min(axis=(1, 2)),
         "gfm_p_max_mw": run.p_mw[..., is_gfm].max(axis=(1, 2)),
+        "gfm_p_min_after_drop_mw": run.p_mw[:, after_drop][..., is_gfm].min(axis=(1, 2)),
+        "gfm_p_max_after_drop_mw": run.p_mw[:, after_drop][..., is_gfm].max(axis=(1, 2)),
         "detection_rate": metrics.detection_rate(run.alarms, run.compromised, run.attack_start),
         "false_alarm_rate": metrics.false_alarm_rate(
             run.alarms, run.compromised, run.params.graph.adj),

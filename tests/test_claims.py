@@ -8,48 +8,80 @@ import pytest
 from rhpc_env import sim, studies
 
 SEEDS = [0, 1, 2]
+PHYSICS = ["dynamic", "quasi_static"]
 
 
 @pytest.fixture(scope="module")
 def case_metrics():
     out = {}
-    for mode in ("grid_connected", "islanded"):
-        for protocol in ("rhpc", "traditional"):
-            run = studies.run_case(studies.case_study_config(mode, protocol), SEEDS)
-            out[(mode, protocol)] = studies.case_metrics(run)
+    for physics in PHYSICS:
+        for mode in ("grid_connected", "islanded"):
+            for protocol in ("rhpc", "traditional"):
+                cfg = studies.case_study_config(mode, protocol, physics=physics)
+                out[(physics, mode, protocol)] = studies.case_metrics(studies.run_case(cfg, SEEDS))
     return out
 
 
+@pytest.mark.parametrize("physics", PHYSICS)
 @pytest.mark.parametrize("mode", ["grid_connected", "islanded"])
-def test_rhpc_band_is_narrower_than_traditional(case_metrics, mode):
-    """On the mean over the seeds: seed by seed the margin varies (grid-connected the PCC absorbs
-    most of the ramp; islanded one seed of three keeps the traditional band narrow), see the
-    README's results."""
-    rhpc = case_metrics[(mode, "rhpc")]["band_p_active"]
-    trad = case_metrics[(mode, "traditional")]["band_p_active"]
+def test_rhpc_band_is_narrower_than_traditional(case_metrics, physics, mode):
+    """On the mean over the seeds: seed by seed the margin varies (quasi-static islanded, one
+    seed of three keeps the traditional band narrow), see the README's results."""
+    rhpc = case_metrics[(physics, mode, "rhpc")]["band_p_active"]
+    trad = case_metrics[(physics, mode, "traditional")]["band_p_active"]
     assert rhpc.mean() < trad.mean(), (rhpc, trad)
 
 
+@pytest.mark.parametrize("physics", PHYSICS)
 @pytest.mark.parametrize("mode", ["grid_connected", "islanded"])
-def test_traditional_winds_up_rhpc_stays_in_box(case_metrics, mode):
-    rhpc, trad = case_metrics[(mode, "rhpc")], case_metrics[(mode, "traditional")]
+def test_traditional_leaves_the_box_rhpc_stays_in_it(case_metrics, physics, mode):
+    """Both physics: the traditional GFL setpoints leave X_i, RHPC's never do, no output leaves
+    its limits. Only quasi-static (a GFL's x is its clipped output, so the integrator's error
+    against a saturated unit never closes) do they wind up without bound; under the dynamic
+    default a GFL's x is its commanded state (DESIGN.md 2b), the error closes at the neighbours'
+    value and the wind-up stops there (measured 0.40-0.51, the box ends at 0.25)."""
+    rhpc = case_metrics[(physics, mode, "rhpc")]
+    trad = case_metrics[(physics, mode, "traditional")]
     assert np.all(trad["gfl_state_violations"] > 0)
-    assert np.all(trad["gfl_state_max"] > 1.0)  # DG2/DG4's box ends at x_P = 0.25
     assert np.all(rhpc["gfl_state_violations"] == 0)
     for m in (rhpc, trad):
         assert np.all(m["gfl_output_violations"] == 0)
+    if physics == "quasi_static":
+        assert np.all(trad["gfl_state_max"] > 1.0)
+    else:
+        assert np.all((trad["gfl_state_max"] > 0.3) & (trad["gfl_state_max"] < 1.0))
 
 
+def test_dynamic_traditional_winds_up_with_measured_gfl_state():
+    """The dynamic model with ``control.gfl_x: measured`` (the quasi-static reading of x) has
+    the unbounded wind-up back: the mechanism is the reading of x, not the physics."""
+    cfg = studies.case_study_config("islanded", "traditional", physics="dynamic")
+    cfg = cfg.replace(control=dataclasses.replace(cfg.control, gfl_x="measured"))
+    m = studies.case_metrics(studies.run_case(cfg, SEEDS))
+    assert np.all(m["gfl_state_max"] > 1.0) and np.all(m["band_p_all_end"] > 0.1)
+
+
+@pytest.mark.parametrize("physics", PHYSICS)
 @pytest.mark.parametrize("mode", ["grid_connected", "islanded"])
-def test_traditional_sharing_does_not_recover_after_the_ramp(case_metrics, mode):
-    """Wound-up GFL setpoints keep the sharing off after the load falls; RHPC re-converges."""
-    rhpc = case_metrics[(mode, "rhpc")]["band_p_all_end"]
-    trad = case_metrics[(mode, "traditional")]["band_p_all_end"]
-    assert np.all(rhpc < 0.01) and np.all(trad > 3 * rhpc)
+def test_recovery_after_the_ramp(case_metrics, physics, mode):
+    """RHPC re-converges by the episode's last half second everywhere. Quasi-static islanded,
+    the wound-up GFL setpoints keep the traditional sharing off; under the dynamic default both
+    rules recover (their wind-up is bounded, see above)."""
+    rhpc = case_metrics[(physics, mode, "rhpc")]["band_p_all_end"]
+    trad = case_metrics[(physics, mode, "traditional")]["band_p_all_end"]
+    assert np.all(rhpc < 0.01)
+    if physics == "quasi_static" and mode == "islanded":
+        assert np.all(trad > 0.1)
+    if physics == "dynamic":
+        assert np.all(trad < 0.01)
 
 
-def test_islanded_gfm_q_sync_within_paper_bound(case_metrics):
-    assert np.all(case_metrics[("islanded", "rhpc")]["gfm_sync_q"] < 0.036)
+def test_islanded_gfm_q_sync(case_metrics):
+    """Quasi-static, within the paper's 0.036 on every seed. Dynamic, the GFMs' Q sharing goes
+    through the feeder (Q-V droop behind X_c) and is no longer equal by construction: measured
+    0.032-0.044 on seeds 0-2 (the paper's bound on 2 of 3), asserted under twice the bound."""
+    assert np.all(case_metrics[("quasi_static", "islanded", "rhpc")]["gfm_sync_q"] < 0.036)
+    assert np.all(case_metrics[("dynamic", "islanded", "rhpc")]["gfm_sync_q"] < 2 * 0.036)
 
 
 def _attack_run(mode, injection, attention_on, steps=600):

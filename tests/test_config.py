@@ -185,3 +185,16 @@ def test_graph_violating_assumption2_fails_at_load(raw):
     def edit(d):  # DG5 (a GFL) talks to nobody
         d["comm"] = {"edges": [["DG1", "DG2"], ["DG2", "DG3"], ["DG3", "DG4"], ["DG1", "DG3"]]}
     expect_error(raw, edit, "comm.edges", "DG5", "Assumption 2")
+
+
+def test_gfl_x_values(raw):
+    expect_error(raw, lambda d: d.setdefault("control", {}).update(gfl_x="output"),
+                 "control.gfl_x", "commanded")
+    assert scenario_from_dict(mutated(raw, lambda d: d.setdefault("control", {}).update(
+        gfl_x="measured"))).control.gfl_x == "measured"
+
+
+def test_packaged_scenarios_default_to_the_dynamic_model_and_8_s():
+    for name in ("islanded", "grid_connected"):
+        cfg = load_config(name)
+        assert cfg.physics == "dynamic" and cfg.episode_steps * cfg.dt_s == pytest.approx(8.0)

@@ -73,7 +73,8 @@ def test_aec_api_test():
 
 @pytest.mark.parametrize("env_id", list(GYM_IDS))
 def test_gymnasium_and_sb3_check_env(env_id):
-    env = gym.make(env_id, predictor=PRED, episode_steps=STEPS, max_episode_steps=STEPS)
+    env = gym.make(env_id, predictor=PRED, config=short_cfg(GYM_IDS[env_id][0]),
+                   max_episode_steps=STEPS)
     gym_check_env(env.unwrapped)
     sb3_check_env(env.unwrapped)
     # the wrapped env too (TimeLimit + order enforcing + passive checker)
@@ -88,7 +89,7 @@ def test_gymnasium_and_sb3_check_env(env_id):
 def test_registration():
     for env_id, (config, view) in GYM_IDS.items():
         spec = gym.spec(env_id)
-        assert spec.max_episode_steps == 600
+        assert spec.max_episode_steps == 800 == load_config(config).episode_steps
         assert spec.vector_entry_point is not None
         assert spec.kwargs["config"] == config
         assert view.lower() in spec.entry_point.lower()
@@ -547,8 +548,26 @@ def test_render(mode):
 
 def test_gym_view_render_rgb_array():
     env = gym.make("RHPC-Islanded-v0", predictor=PRED, render_mode="rgb_array",
-                   episode_steps=STEPS)
+                   config=short_cfg("islanded"))
     env.reset(seed=0)
     env.step(env.action_space.sample())
     frame = env.render()
     assert frame.shape[2] == 3 and frame.dtype == np.uint8
+
+
+def test_attacker_needs_a_step_inside_the_episode():
+    """fdi.start_s must fall before the last step for a learning attacker (else its reward is
+    always 0); a scripted-attack defender env only warns; evaluation with no attack is fine."""
+    from rhpc_env.config import ConfigError
+    from rhpc_env.evaluation import Matchup, evaluate
+
+    with pytest.raises(ConfigError, match=r"fdi.start_s = 2 s is step 200, past the episode's "
+                                          r"last step 59 \(episode_steps = 60"):
+        gym.make("RHPC-Islanded-v0", predictor=PRED, episode_steps=60, max_episode_steps=60)
+    with pytest.raises(ConfigError, match="fdi.start_s"):
+        rhpc_env.parallel_env("grid_connected", predictor=PRED, episode_steps=200)
+    rhpc_env.parallel_env("grid_connected", predictor=PRED, episode_steps=201)  # step 200 acts
+    with pytest.warns(UserWarning, match="the scripted attacks never act"):
+        gym.make("RHPC-Islanded-Defender-v0", predictor=PRED, episode_steps=60)
+    out = evaluate(Matchup("islanded", "rhpc", "none"), [0], episode_steps=5)
+    assert np.isfinite(out["damage"]).all()

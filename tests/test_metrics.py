@@ -178,3 +178,15 @@ def test_time_mask():
     np.testing.assert_array_equal(time_mask(t, 1.0, 2.0), [0, 0, 1, 1, 0, 0])
     np.testing.assert_array_equal(time_mask(t, 2.0), [0, 0, 0, 0, 1, 1])
     np.testing.assert_array_equal(time_mask(3 * np.arange(4) * 0.1, 0.3), [0, 1, 1, 1])
+
+
+def test_rocof_backward_difference_and_units_axis():
+    from rhpc_env.metrics import rocof
+
+    f = np.array([[0.0, 0.01, 0.03, 0.03], [0.0, -0.02, 0.0, 0.0]])  # Hz, dt = 10 ms
+    np.testing.assert_allclose(rocof(f, 0.01), [2.0, 2.0])
+    mask = np.array([True, True, False, False])  # only the step-1 rate is masked in
+    np.testing.assert_allclose(rocof(f, 0.01, mask), [1.0, 2.0])
+    per_unit = np.stack([f, 3 * f], axis=-1)  # (B, T, G): the largest unit counts
+    np.testing.assert_allclose(rocof(per_unit, 0.01), [6.0, 6.0])
+    assert np.isnan(rocof(f, 0.01, np.array([True, False, False, False]))).all()

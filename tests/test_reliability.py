@@ -229,7 +229,7 @@ def test_model_of_another_observation_size_names_both_sizes(full_knowledge_attac
     # evaluate() applies the model's recorded options, so the same model fits there
     result = evaluate(Matchup("islanded", "rhpc", "learned",
                               attacker_model=str(full_knowledge_attacker)), [0],
-                      episode_steps=5)
+                      episode_steps=205)  # the attack starts at step 200
     assert np.isfinite(result["damage"]).all()
 
 

@@ -12,7 +12,9 @@ STEPS = 250
 
 
 def params_for(mode, **fdi):
-    cfg = load_config(mode)
+    """The quasi-static core (x = the measured output; tests/test_sim_dynamic.py covers the RMS
+    model)."""
+    cfg = load_config(mode).replace(physics="quasi_static")
     cfg = dataclasses.replace(cfg, fdi=dataclasses.replace(cfg.fdi, **fdi))
     return sim.make_params(cfg, predictor="hold")
 

@@ -78,7 +78,8 @@ def test_dynamic_episode_through_parallel_env(mode, protocol):
 
 
 def test_quasi_static_info_keys_unchanged():
-    env = rhpc_env.parallel_env(load_config("islanded"), predictor="hold")
+    env = rhpc_env.parallel_env(load_config("islanded").replace(physics="quasi_static"),
+                                predictor="hold")
     _, info = env.reset(seed=0)
     assert not GRID_KEYS & set(info["defender"]["grid"])
 
@@ -86,6 +87,7 @@ def test_quasi_static_info_keys_unchanged():
 @pytest.mark.parametrize("mode", MODES)
 def test_gymnasium_checker_passes_dynamic(mode):
     cfg = dynamic(load_config(mode), episode_steps=60)
+    cfg = cfg.replace(fdi=dataclasses.replace(cfg.fdi, start_s=0.2))
     gym_check_env(AttackerEnv(cfg, predictor="hold"))
 
 
@@ -219,12 +221,12 @@ def test_config_errors_name_the_field(changes, field):
 def test_gfl_lag_rule():
     """Under physics: dynamic the GFL lag is dynamics.tau_gfl_s; control.gfl_lag_s must be 0.
     Under quasi_static the dynamics section's sub-step is not checked (it is not used)."""
-    data = _packaged("grid_connected")
+    data = {**_packaged("grid_connected"), "physics": "quasi_static"}
     data["control"] = {"gfl_lag_s": 0.05}
     assert scenario_from_dict(data).control.gfl_lag_s == 0.05
     with pytest.raises(ConfigError, match="control.gfl_lag_s"):
         scenario_from_dict({**data, "physics": "dynamic"})
-    coarse = {**_packaged("grid_connected"), "dynamics": {"substeps": 1}}
+    coarse = {**data, "control": {}, "dynamics": {"substeps": 1}}
     assert scenario_from_dict(coarse).dynamics.substeps == 1
 
 

@@ -51,6 +51,7 @@ from rhpc_env.config import MAX_EPISODE_STEPS, ScenarioConfig, load_config
 from rhpc_env.control import attention as att
 from rhpc_env.envs import kernels
 from rhpc_env.envs.suite import NONE, AttackSuite, resolve_attack_names
+from rhpc_env.errors import ConfigError
 from rhpc_env.grid.powerflow import BLAS_BATCH
 
 ROLES = ("attacker", "defender")
@@ -337,6 +338,9 @@ class RHPCCore:
     are played by their reference: the attacker by the scripted attacks of ``options.attacks``
     (one drawn per episode from the env's generator; ``"none"``: no attack), the defender by the
     scenario's fixed sigma. See :class:`rhpc_env.envs.parallel.RHPCParallelEnv` for the spec.
+
+    ``attack_window``: a learning attacker must have a step to act (``fdi.start_s`` before the
+    episode's last step, else a ConfigError); False skips the check (evaluation with no attack).
     """
 
     def __init__(
@@ -345,6 +349,7 @@ class RHPCCore:
         num_envs: int,
         learners: Sequence[str] = ROLES,
         options: EnvOptions | None = None,
+        attack_window: bool = True,
     ) -> None:
         options = options or EnvOptions()
         learners = tuple(r for r in ROLES if r in tuple(learners))
@@ -362,6 +367,8 @@ class RHPCCore:
         self.T = cfg.episode_steps
         self.dt = cfg.dt_s
         self.start_s = cfg.fdi.start_s
+        if attack_window:
+            self._check_attack_window()
         self.adj = params.graph.adj
         self.names = params.graph.names
 
@@ -375,6 +382,10 @@ class RHPCCore:
             self.attack_names = names
         else:
             self.attack_names = ()
+        if self.suite is not None and self.first_attack_step >= self.T:
+            logger.warn(f"fdi.start_s = {self.start_s:g} s lies past the episode's last step "
+                        f"(episode_steps = {self.T}, dt = {self.dt:g} s): the scripted attacks "
+                        "never act")
         self.twin = self.attacker_learns if options.twin is None else bool(options.twin)
         if self.attacker_learns and not self.twin:
             raise ValueError("the learning attacker's reward needs the attack-free twin "
@@ -617,6 +628,21 @@ class RHPCCore:
 
     # ----------------------------------------------------------------------------------------
     # stepping
+
+    @property
+    def first_attack_step(self) -> int:
+        """The first step k whose injection acts (k dt >= fdi.start_s)."""
+        return max(0, math.ceil((self.start_s - _T_EPS) / self.dt))
+
+    def _check_attack_window(self) -> None:
+        """A learning attacker needs at least one step at which its injections act."""
+        if self.attacker_learns and self.first_attack_step >= self.T:
+            raise ConfigError(
+                f"fdi.start_s = {self.start_s:g} s is step {self.first_attack_step}, past the "
+                f"episode's last step {self.T - 1} (episode_steps = {self.T}, dt = "
+                f"{self.dt:g} s): the attacker would never act and its reward would always be 0. "
+                f"Use episode_steps > {self.first_attack_step} or fdi.start_s <= "
+                f"{(self.T - 1) * self.dt:g} s")
 
     def injection_active(self) -> np.ndarray:
         """(B,) bool: injections act at the next step (its t = k dt >= fdi.start_s)."""

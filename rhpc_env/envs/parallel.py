@@ -160,7 +160,7 @@ class RHPCParallelEnv(ParallelEnv):
 
     * termination: a power flow fails to converge (``info["powerflow_converged"]`` False;
       the state is frozen at the last converged step). Nothing raises inside ``step``.
-    * truncation: after ``episode_steps`` steps (the scenario's, 600 = 6 s, or the argument).
+    * truncation: after ``episode_steps`` steps (the scenario's, 800 = 8 s, or the argument).
     Both agents end together; ``agents`` is then empty and ``step`` raises until ``reset``.
 
     ## Info (every agent, the same content; the nested dicts are shared between the agents)
@@ -190,7 +190,7 @@ class RHPCParallelEnv(ParallelEnv):
     | compromised_links | "config" | fixed list of (sender, receiver) names, None = drawn at    |
     |                   |          | reset (per_node per receiver), "config" = fdi.links        |
     | per_node          | None     | drawn links per receiver (None: fdi.per_node)              |
-    | episode_steps     | None     | episode length T (None: the config's, 600)                 |
+    | episode_steps     | None     | episode length T (None: the config's, 800)                 |
     | phi_max           | 1.0      | injection scale (x units)                                  |
     | rate_form         | False    | attacker actions are increments of phi                     |
     | knowledge         | "links"  | attacker sees its links only, or "full" (adds x, act, ref) |

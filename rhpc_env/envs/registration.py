@@ -1,8 +1,9 @@
 """Registration of the environments with Gymnasium and PettingZoo (run by ``import rhpc_env``).
 
 Gymnasium (``gymnasium.make(id)`` / ``gymnasium.make_vec(id, num_envs=N,
-vectorization_mode="vector_entry_point")``), each with ``max_episode_steps=600`` (the scenarios'
-T; the one time limit) and a ``vector_entry_point`` over the batched core:
+vectorization_mode="vector_entry_point")``), each with ``max_episode_steps=800`` (the scenarios'
+T, ``ScenarioConfig.episode_steps``; the one time limit) and a ``vector_entry_point`` over the
+batched core:
 
 | id                              | view     | inside                                   |
 |---------------------------------|----------|------------------------------------------|
@@ -19,7 +20,9 @@ Registering twice is a no-op.
 
 from __future__ import annotations
 
-EPISODE_STEPS = 600
+from rhpc_env.config import ScenarioConfig
+
+EPISODE_STEPS = ScenarioConfig.episode_steps
 
 GYM_IDS: dict[str, tuple[str, str]] = {
     "RHPC-Islanded-v0": ("islanded", "Attacker"),

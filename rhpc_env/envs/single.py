@@ -12,7 +12,7 @@ Spaces, rewards, info and options are those of the agent of the same name in
 batched core with B = 1.
 
 Episode end: ``terminated`` when a power flow fails (``info["powerflow_converged"]`` False).
-The time limit is the registered ``max_episode_steps`` (600 = the scenarios' T): these views
+The time limit is the registered ``max_episode_steps`` (800 = the scenarios' T): these views
 never truncate by themselves, Gymnasium's ``TimeLimit`` does. Stepping past the scenario's
 ``episode_steps`` (without the wrapper, or with a larger limit) continues with the scenario's
 last random draws held and the time feature at 1; a warning says so at reset when the spec's

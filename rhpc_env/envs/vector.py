@@ -13,7 +13,7 @@ with that seed (up to the power flow's ~1e-9 tolerance).
   ``info["final_obs"]`` / ``info["final_info"]`` (masks ``_final_obs`` / ``_final_info``);
   ``DISABLED``: no autoreset (restart members with ``reset(options={"reset_mask": mask})``,
   Gymnasium's convention). Truncation at ``max_episode_steps`` (make_vec passes the
-  registered 600; default: the scenario's ``episode_steps``). info is a dict of arrays with the
+  registered 800; default: the scenario's ``episode_steps``). info is a dict of arrays with the
   env axis first (the ParallelEnv's keys).
 * :class:`RHPCVecEnv`, a ``stable_baselines3.common.vec_env.VecEnv``: SB3's same-step
   autoreset with ``infos[b]["terminal_observation"]`` and ``infos[b]["TimeLimit.truncated"]``;

@@ -98,7 +98,8 @@ CASES = _cases()
 
 
 def case_config(case: dict):
-    cfg = load_config(case["mode"])
+    """The case's scenario, pinned to what was recorded: quasi-static physics, 600 steps."""
+    cfg = load_config(case["mode"]).replace(physics="quasi_static", episode_steps=600)
     control = dataclasses.replace(cfg.control, protocol=case["protocol"])
     comm = cfg.comm
     variant = case.get("variant")

@@ -55,6 +55,12 @@ CASES: dict[str, dict] = {
 }
 
 
+def recorded_config(name: str):
+    """The scenario as recorded: the quasi-static physics and 600-step episodes (the defaults
+    then), so that the recording pins that model bit for bit."""
+    return rhpc_env.load_config(name).replace(physics="quasi_static", episode_steps=600)
+
+
 def fingerprint(obs: np.ndarray, salt: int) -> np.ndarray:
     """(B,) projection of float64(obs) (B, dim) on a fixed random vector."""
     obs = np.asarray(obs, dtype=np.float64).reshape(len(obs), -1)
@@ -72,7 +78,7 @@ def _terms(info: dict) -> np.ndarray:
 
 def run_parallel(case: dict) -> dict[str, np.ndarray]:
     opts = {k: v for k, v in case.items() if k not in ("kind", "steps", "config", "fdi_f")}
-    cfg = rhpc_env.load_config(case.get("config", "islanded"))
+    cfg = recorded_config(case.get("config", "islanded"))
     if "fdi_f" in case:
         cfg = cfg.replace(fdi=dataclasses.replace(cfg.fdi, f=case["fdi_f"]))
     env = rhpc_env.parallel_env(cfg, **opts)
@@ -104,7 +110,7 @@ def run_parallel(case: dict) -> dict[str, np.ndarray]:
 def run_vector(case: dict) -> dict[str, np.ndarray]:
     cls = AttackerVectorEnv if case["kind"] == "attacker" else DefenderVectorEnv
     opts = {k: v for k, v in case.items() if k not in ("kind", "steps", "n")}
-    env = cls(case["n"], **opts)
+    env = cls(case["n"], config=recorded_config("islanded"), **opts)
     rng = np.random.default_rng(11)
     obs, _ = env.reset(seed=5)
     rows: dict[str, list] = {"obs": [fingerprint(obs, 0)], "reward": [], "terms": [],
