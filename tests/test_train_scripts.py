@@ -91,8 +91,14 @@ def test_reproduce_smoke(tmp_path):
     out = tmp_path / "rep"
     run("reproduce.py", "--seeds", 1, "--out", out)
     claims = json.loads((out / "claims.json").read_text())
-    assert {"claim", "mode", "paper", "ours_rhpc", "ours_traditional"} <= set(claims[0])
-    assert len(list(out.glob("*.png"))) == 6
+    assert {"claim", "mode", "physics", "paper", "ours_rhpc", "ours_traditional",
+            "definition"} <= set(claims[0])
+    by_physics = {ph: [(r["claim"], r["mode"]) for r in claims if r["physics"] == ph]
+                  for ph in ("dynamic", "quasi_static")}
+    assert by_physics["dynamic"] == by_physics["quasi_static"] and by_physics["dynamic"]
+    # 4 cases x 2 physics, 2 load profiles, 2 dynamics figures
+    assert len(list(out.glob("*.png"))) == 12
+    assert "dynamic, RHPC" in (out / "claims.md").read_text()
 
 
 def test_bad_argument_is_a_clear_error(tmp_path):

@@ -41,6 +41,9 @@ from rhpc_env.control.predictor import make_predictor  # noqa: E402
 from rhpc_env.grid.powerflow import build_feeder  # noqa: E402
 
 PATH = Path(__file__).with_name("golden_core.npz")
+# The LSTM weights the rollouts were recorded with (trained on the quasi-static model): the
+# recording pins the simulator's code, not the shipped weights, which train/predictor.py redoes.
+LSTM_WEIGHTS = Path(__file__).with_name("lstm_golden.npz")
 STEPS = 150
 START_S = 0.5  # the attack starts at step 50 (dt = 0.01 s)
 SEEDS = (3, 7, 3)
@@ -134,7 +137,8 @@ def make_params(case: dict) -> sim.SimParams:
     # it, and the fingerprint of ``predicted`` covers the links off the graph too).
     pred = case["predictor"]
     if pred in ("lstm", "lstm64"):
-        pred = make_predictor("lstm", dtype=np.float64 if pred == "lstm64" else np.float32)
+        pred = make_predictor("lstm", LSTM_WEIGHTS,
+                              dtype=np.float64 if pred == "lstm64" else np.float32)
     with mock.patch.object(sim, "build_feeder", feeder):
         return sim.make_params(cfg, predictor=pred)
 

@@ -27,6 +27,7 @@ import dataclasses
 import sys
 import warnings
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 
@@ -35,9 +36,12 @@ if str(ROOT) not in sys.path:
     sys.path.append(str(ROOT))  # after PYTHONPATH: a worktree of an older commit comes first
 
 import rhpc_env  # noqa: E402
+from rhpc_env.control import predictor  # noqa: E402
+from rhpc_env.envs.core import cached_params  # noqa: E402
 from rhpc_env.envs.vector import AttackerVectorEnv, DefenderVectorEnv  # noqa: E402
 
 PATH = Path(__file__).with_name("golden_env.npz")
+LSTM_WEIGHTS = Path(__file__).with_name("lstm_golden.npz")  # as in make_golden.py
 TERMS = ("band", "tracking", "freq", "false_alarms", "damage", "own_alarms", "energy")
 
 CASES: dict[str, dict] = {
@@ -125,7 +129,14 @@ def run_vector(case: dict) -> dict[str, np.ndarray]:
 
 
 def run_case(case: dict) -> dict[str, np.ndarray]:
-    return run_parallel(case) if case["kind"] == "parallel" else run_vector(case)
+    """The case with the recorded LSTM weights (``make_golden.LSTM_WEIGHTS``) in place of the
+    shipped ones; the env's params cache is cleared around it so no other weights leak in."""
+    cached_params.cache_clear()
+    try:
+        with mock.patch.object(predictor, "DEFAULT_WEIGHTS", LSTM_WEIGHTS):
+            return run_parallel(case) if case["kind"] == "parallel" else run_vector(case)
+    finally:
+        cached_params.cache_clear()
 
 
 def main() -> None:
