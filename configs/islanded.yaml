@@ -36,9 +36,15 @@ powerflow:
 # below; `physics: quasi_static` gives one power flow per step instead (the GFMs share a mismatch
 # at once). Under dynamic, control.gfl_lag_s must be 0 (the GFL lag is tau_gfl_s).
 physics: dynamic
+# Time scales (DESIGN.md 2b; measured by train/timescales.py): the primary layer settles to 2 %
+# in 0.20 s after a load step (the GFM filter tau_f and the GFL lag tau_gfl, 50 ms each), the
+# secondary consensus with c = 0.05 per 10 ms step in 0.90 s on an instantaneous primary:
+# 4.6 times slower, as a hierarchy should be.
+control:
+  c: 0.05
 dynamics:
   tau_f_s: 0.05
-  tau_gfl_s: 0.1
+  tau_gfl_s: 0.05
   x_c_pu: 0.05
   substeps: 1
   scheme: rk4

@@ -161,10 +161,12 @@ class ControlConfig:
     ``protocol``: ``rhpc`` (projection + activation, eqs. ctrl_gfl/ctrl_gfm), ``traditional``
     (no projection, no activation: GFL setpoints integrate the consensus error and wind up),
     ``wmsr`` (W-MSR with ``wmsr_f`` values trimmed above and below) and ``median``, the last two
-    with RHPC's projection and activation. ``c`` is the step size, ``pinning_gain`` the b_i of the
-    pinned GFMs (``pinned``: DG names, default every GFM). ``boundary_tol`` is the activation's
-    tolerance for "on the boundary of X_j". ``predictor`` fills lost packets. ``gfl_lag_s`` is an
-    optional first-order lag of the GFL output (0: output = clipped setpoint).
+    with RHPC's projection and activation. ``c`` is the step size (default 0.05: the consensus
+    settles to 2 % in 0.9 s, several times the primary layer's 0.2 s; train/timescales.py),
+    ``pinning_gain`` the b_i of the pinned GFMs (``pinned``: DG names, default every GFM).
+    ``boundary_tol`` is the activation's tolerance for "on the boundary of X_j". ``predictor``
+    fills lost packets. ``gfl_lag_s`` is an optional first-order lag of the GFL output (0: output
+    = clipped setpoint).
 
     ``gfl_x`` (``physics: dynamic`` only): what a GFL's x is, ``commanded`` (default, DESIGN.md
     2b: its commanded increment s, so the traditional rule's integrator error closes on its own
@@ -174,7 +176,7 @@ class ControlConfig:
     """
 
     protocol: Literal["rhpc", "traditional", "wmsr", "median"] = "rhpc"
-    c: float = 0.3
+    c: float = 0.05
     pinning_gain: float = 1.0
     pinned: tuple[str, ...] | None = None
     boundary_tol: float = 1e-6
@@ -251,9 +253,11 @@ class DynamicsParams:
             10-100 ms of the droop literature (the power-measurement low-pass filter of Pogaku,
             Prodanovic and Green 2007, corner of a few Hz; DESIGN.md 2b); it sets the VSM
             inertia M = tau_f / m_p (D'Arco and Suul 2014).
-        tau_gfl_s: GFL inner-loop time constant tau_gfl (s), (0, 1]. Default 0.1 s, DESIGN.md
-            2b's default: a grid-feeding unit's power loop tracking its reference (Rocabert et
-            al. 2012, grid-feeding converters) an order slower than the GFM filter. Under
+        tau_gfl_s: GFL inner-loop time constant tau_gfl (s), (0, 1]. Default 0.05 s: a
+            grid-feeding unit's power loop tracking its reference (Rocabert et al. 2012,
+            grid-feeding converters) at the GFM filter's bandwidth, so that the primary layer
+            settles in 0.2 s, 4.6 times faster than the secondary (train/timescales.py; DESIGN.md
+            2b's 0.1 s put the primary's 2 % settling at 0.39 s). Under
             ``physics: dynamic`` this is the GFL lag (``control.gfl_lag_s`` must then be 0).
         x_c_pu: GFM coupling reactance X_c (pu on the DG's rating |P_DG + j Q_DG|), (0, 1].
             Default 0.05 pu, the low end of the 0.05-0.15 pu usually assumed for an inverter's
@@ -274,7 +278,7 @@ class DynamicsParams:
     """
 
     tau_f_s: float = 0.05
-    tau_gfl_s: float = 0.1
+    tau_gfl_s: float = 0.05
     x_c_pu: float = 0.05
     substeps: int = 1
     current_limit_pu: float | None = None

@@ -101,8 +101,10 @@ CASES = _cases()
 
 
 def case_config(case: dict):
-    """The case's scenario, pinned to what was recorded: quasi-static physics, 600 steps."""
+    """The case's scenario, pinned to what was recorded: quasi-static physics, 600 steps,
+    c = 0.3."""
     cfg = load_config(case["mode"]).replace(physics="quasi_static", episode_steps=600)
+    cfg = cfg.replace(control=dataclasses.replace(cfg.control, c=0.3))
     control = dataclasses.replace(cfg.control, protocol=case["protocol"])
     comm = cfg.comm
     variant = case.get("variant")

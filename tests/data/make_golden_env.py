@@ -60,9 +60,10 @@ CASES: dict[str, dict] = {
 
 
 def recorded_config(name: str):
-    """The scenario as recorded: the quasi-static physics and 600-step episodes (the defaults
-    then), so that the recording pins that model bit for bit."""
-    return rhpc_env.load_config(name).replace(physics="quasi_static", episode_steps=600)
+    """The scenario as recorded: the quasi-static physics, 600-step episodes and c = 0.3 (the
+    defaults then), so that the recording pins that model bit for bit."""
+    cfg = rhpc_env.load_config(name).replace(physics="quasi_static", episode_steps=600)
+    return cfg.replace(control=dataclasses.replace(cfg.control, c=0.3))
 
 
 def fingerprint(obs: np.ndarray, salt: int) -> np.ndarray:
