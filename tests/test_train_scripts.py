@@ -96,9 +96,11 @@ def test_reproduce_smoke(tmp_path):
     by_physics = {ph: [(r["claim"], r["mode"]) for r in claims if r["physics"] == ph]
                   for ph in ("dynamic", "quasi_static")}
     assert by_physics["dynamic"] == by_physics["quasi_static"] and by_physics["dynamic"]
-    # 4 cases x 2 physics, 2 load profiles, 2 dynamics figures
-    assert len(list(out.glob("*.png"))) == 12
+    # 4 cases x 2 physics, 2 load profiles, 2 dynamics figures, the stability figure
+    assert len(list(out.glob("*.png"))) == 13
     assert "dynamic, RHPC" in (out / "claims.md").read_text()
+    stab = json.loads((out / "stability.json").read_text())
+    assert len(stab) == 8 and all(r["split_residual"] < 1e-12 for r in stab)
 
 
 def test_bad_argument_is_a_clear_error(tmp_path):

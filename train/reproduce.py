@@ -15,7 +15,9 @@ quasi-static one beside it). Writes, under ``--out``:
   ``<mode>_dynamics.png``: the GFMs' power and frequency under both protocols (dynamic model);
 * ``claims.json`` (rows with keys claim, mode, physics, paper, ours_rhpc, ours_traditional,
   definition) and ``claims.md``: every figure the case studies report beside ours (mean over
-  seeds), both physics side by side, each metric defined in one line.
+  seeds), both physics side by side, each metric defined in one line;
+* ``stability.json`` / ``stability.md``: the paper's Lemma 2 and Theorem 1 checked on the same
+  case studies (:mod:`rhpc_env.stability`), and ``stability_islanded_rhpc.png``.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from rhpc_env import studies  # noqa: E402
+from rhpc_env import stability, studies  # noqa: E402
 from rhpc_env.atomic import atomic_save, atomic_write_bytes  # noqa: E402
 
 MODES = ("grid_connected", "islanded")
@@ -275,6 +277,34 @@ def run_physics(physics: str, seeds: list[int], predictor: str | None, out: Path
     return rows
 
 
+def stability_section(physics: list[str], seeds: list[int], predictor: str | None,
+                      out: Path) -> list[dict]:
+    """Lemma 2 and Theorem 1 checked on the four case studies under each physics model
+    (:mod:`rhpc_env.stability`); the figure of the islanded RHPC case (first physics)."""
+    rows = []
+    for ph in physics:
+        for mode in MODES:
+            for protocol in PROTOCOLS:
+                cfg = studies.case_study_config(mode, protocol, physics=ph)
+                traj = stability.record_case(cfg, seeds, predictor)
+                an = stability.analyse(traj)
+                rows.append(stability.summarise(an))
+                if (ph, mode, protocol) == (physics[0], "islanded", "rhpc"):
+                    stability.plot(an, out / "stability_islanded_rhpc.png")
+    return rows
+
+
+def stability_markdown(rows: list[dict], seeds: int) -> str:
+    lines = [stability.format_table(rows), "",
+             f"Seeds 0..{seeds - 1}, the paper's exponential FDI; mu_rho is the paper's "
+             "Xi / (1 - sup rho), mu_2 = Xi / (1 - sup ||M_ess||_2) the valid one (inf: "
+             "vacuous). Verdicts:", ""]
+    for r in rows:
+        name = " ".join(str(r[k]) for k in ("mode", "protocol", "physics"))
+        lines.append(f"- **{name}**: " + "; ".join(stability.verdict(r)) + ".")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -300,6 +330,10 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_bytes(args.out / "claims.json", json.dumps(rows, indent=2).encode())
     atomic_write_bytes(args.out / "claims.md", claims_markdown(rows, len(seeds)).encode())
     print(claims_markdown(rows, len(seeds)))
+    stab = stability_section(physics, seeds, args.predictor, args.out)
+    atomic_write_bytes(args.out / "stability.json", json.dumps(stab, indent=2).encode())
+    atomic_write_bytes(args.out / "stability.md", stability_markdown(stab, len(seeds)).encode())
+    print(stability_markdown(stab, len(seeds)))
     print(f"wrote {args.out} in {time.perf_counter() - start:.1f} s")
     return 0
 
