@@ -15,7 +15,6 @@ dgs:
   - {name: DG5, kind: gfl, bus: 32, p_mw: 0.4, p_min_mw: 0.0, p_max_mw: 0.8, q_mvar: 0.3, q_min_mvar: -0.6, q_max_mvar: 0.6}
 tertiary:
   method: table
-  period_steps: 0
 load:
   # Total fluctuation (t_s, dP_MW, dQ_MVAr): the 2 s - 4 s plateau drives DG2 and DG4 to 0.5 MW.
   profile: ramp

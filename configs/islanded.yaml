@@ -16,7 +16,6 @@ dgs:
   - {name: DG5, kind: gfl, bus: 32, p_mw: 0.4, p_min_mw: 0.0, p_max_mw: 0.8, q_mvar: 0.3, q_min_mvar: -0.6, q_max_mvar: 0.6}
 tertiary:
   method: table
-  period_steps: 0
 load:
   # Steeper ramps than grid-connected: a fast rise that saturates DG2 and DG4, a fast drop.
   profile: ramp

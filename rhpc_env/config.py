@@ -29,6 +29,13 @@ N_BUS_CASE33BW = 33
 
 Physics = Literal["quasi_static", "dynamic"]
 
+REMOVED_FIELDS = {
+    "tertiary.period_steps": "removed (it was validated but never used): the tertiary dispatch "
+                             "runs once, at the forecast load, its time scale being far longer "
+                             "than an episode; delete the key",
+}
+"""Keys a scenario may no longer set, with what to do instead (a ConfigError names them)."""
+
 MAX_EPISODE_STEPS = 1_000_000
 """Longest episode (2.8 h at 10 ms): an episode's random draws (delays, losses, the load path)
 are sampled at reset, about 0.5 kB a step per microgrid (1 kB with the attacker's twin)."""
@@ -83,14 +90,12 @@ class NetworkConfig:
 
 @dataclass(frozen=True)
 class TertiaryConfig:
-    """Tertiary dispatch: ``table`` (the paper's setpoints) or ``opf`` (pandapower ``runopp``).
-
-    ``period_steps`` > 0 re-runs the dispatch every that many secondary steps on the load seen
-    then (0: once at reset).
+    """Tertiary dispatch: ``table`` (the paper's setpoints) or ``opf`` (pandapower ``runopp``),
+    run once per scenario at the forecast load: the tertiary time scale t_l (minutes) is far
+    longer than an 8 s episode, so the setpoints are constant within it.
     """
 
     method: Literal["table", "opf"] = "table"
-    period_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -428,6 +433,9 @@ def build_dataclass(tp: Any, value: Any, path: str = "") -> Any:
         hints = typing.get_type_hints(tp)
         names = {f.name for f in dataclasses.fields(tp)}
         unknown = sorted(set(value) - names)
+        for key in unknown:
+            if _join(path, key) in REMOVED_FIELDS:
+                raise ConfigError(f"{_join(path, key)}: {REMOVED_FIELDS[_join(path, key)]}")
         if unknown:
             raise ConfigError(
                 f"{_join(path, unknown[0])}: unknown key; allowed keys are {sorted(names)}"
@@ -533,8 +541,6 @@ def validate(cfg: ScenarioConfig) -> None:
     _check_positive(net.load_scale, "network.load_scale")
     _check(0.9 <= net.slack_vm_pu <= 1.1, "network.slack_vm_pu",
            f"allowed range is [0.9, 1.1], got {net.slack_vm_pu}")
-    _check(cfg.tertiary.period_steps >= 0, "tertiary.period_steps",
-           f"must be >= 0, got {cfg.tertiary.period_steps}")
     _validate_load(cfg.load)
     pf = cfg.powerflow
     _check(0 < pf.tol_pu <= 1e-4, "powerflow.tol_pu",

@@ -143,7 +143,7 @@ def test_comm_edge_naming_unknown_dg(raw):
 FIELDS = [
     ("dt_s",), ("episode_steps",), ("min_base",), ("mode",), ("reference_gfm",),
     ("network", "load_scale"), ("network", "slack_vm_pu"), ("tertiary", "method"),
-    ("tertiary", "period_steps"), ("dgs", 0, "p_mw"), ("dgs", 1, "p_min_mw"),
+    ("dgs", 0, "p_mw"), ("dgs", 1, "p_min_mw"),
     ("dgs", 1, "p_max_mw"), ("dgs", 2, "bus"), ("dgs", 3, "q_mvar"), ("dgs", 4, "kind"),
     ("dgs", 0, "droop_p_hz_per_mw"), ("load", "profile"), ("powerflow", "tol_pu"),
     ("powerflow", "max_iter"), ("control", "c"), ("comm", "loss_prob"), ("fdi", "f"),
@@ -198,3 +198,8 @@ def test_packaged_scenarios_default_to_the_dynamic_model_and_8_s():
     for name in ("islanded", "grid_connected"):
         cfg = load_config(name)
         assert cfg.physics == "dynamic" and cfg.episode_steps * cfg.dt_s == pytest.approx(8.0)
+
+
+def test_removed_field_is_named_with_what_to_do(raw):
+    expect_error(raw, lambda d: d["tertiary"].update(period_steps=10), "tertiary.period_steps",
+                 "removed", "delete the key")
