@@ -93,6 +93,11 @@ def _policy(core: RHPCCore, role: str, name: str, model: str | None) -> Policy:
     return ScriptedAttackPolicy(core, name)
 
 
+def attacker_policy(core: RHPCCore, model_path: str) -> Policy:
+    """A trained attacker's deterministic policy on ``core``, checked to fit its spaces."""
+    return _policy(core, "attacker", "learned", model_path)
+
+
 def options_path(model_path: str | Path) -> Path:
     """Where a trained model's env options live: ``<stem>.env.json`` beside the zip."""
     path = Path(model_path)

@@ -114,7 +114,7 @@ import numpy as np
 
 from rhpc_env import sim
 from rhpc_env.atomic import atomic_save, atomic_write_bytes, atomic_write_json
-from rhpc_env.config import ScenarioConfig, packaged_names
+from rhpc_env.config import ScenarioConfig, load_config, packaged_names
 from rhpc_env.control.attention import broadcast_sigma, sanitize
 
 SAT_TOL = 1e-9
@@ -275,6 +275,31 @@ def record_case(
         rec.add(state, info, sigma)
     return rec.trajectory(mode=cfg.mode, physics=cfg.physics, protocol=cfg.control.protocol,
                           attack=cfg.fdi.attack, load=cfg.load.profile, seeds=list(seeds))
+
+
+def record_learned_attacker(
+    cfg: ScenarioConfig, model_path: str | Path, seeds: Sequence[int]
+) -> Trajectory:
+    """Run a trained attacker (an SB3 ``.zip`` of ``train/adversary.py``, with the env options it
+    was trained with) against the scenario's reference defender for every seed, and record.
+
+    The batch holds the attacked rows and their attack-free twins (the env's damage reference);
+    both are analysed, the twins being runs with no attack."""
+    from rhpc_env.envs.core import EnvOptions, RHPCCore
+    from rhpc_env.evaluation import attacker_policy, model_options
+
+    core = RHPCCore(cfg, len(seeds), learners=("attacker",),
+                    options=model_options(EnvOptions(), str(model_path), None))
+    policy = attacker_policy(core, str(model_path))
+    core.seed(list(seeds))
+    core.reset()
+    rec = Recorder(core.params, core.state)
+    for _ in range(core.T):
+        core.step(attacker_action=policy(core.observe("attacker")))
+        rec.add(core.state, core.last_info)
+    return rec.trajectory(mode=cfg.mode, physics=cfg.physics, protocol=cfg.control.protocol,
+                          attack=f"learned ({Path(model_path).parent.name})",
+                          load=cfg.load.profile, seeds=list(seeds))
 
 
 # --------------------------------------------------------------------------------------------
@@ -916,6 +941,9 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m rhpc_env.stability", description=(
         "Check Lemma 2 and Theorem 1 (UUB) on a fresh case study or a saved trajectory."))
     p.add_argument("--trajectory", type=Path, help="analyse this .npz instead of a fresh run")
+    p.add_argument("--attacker-model", type=Path,
+                   help="run this trained attacker (.zip of train/adversary.py) against the "
+                        "RHPC defender of --mode instead of a scripted attack")
     p.add_argument("--mode", default="islanded", choices=["grid_connected", "islanded"])
     p.add_argument("--protocol", default="rhpc",
                    choices=["rhpc", "traditional", "wmsr", "median"])
@@ -939,6 +967,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = _parser().parse_args(argv)
     if args.trajectory is not None:
         traj = Trajectory.load(args.trajectory)
+    elif args.attacker_model is not None:
+        cfg = load_config(args.mode).replace(physics=args.physics)
+        traj = record_learned_attacker(cfg, args.attacker_model, args.seeds)
     else:
         from rhpc_env.studies import case_study_config
 

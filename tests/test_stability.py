@@ -257,3 +257,27 @@ def test_full_grid_ou(case, mode, protocol, physics):
         check_theorem(an)
     ult = np.stack([an.seeds["ultimate_error"] for an in runs])
     assert np.all(np.diff(ult, axis=0) > 0), ult
+
+
+def test_learned_attacker_is_recorded_and_checked(tmp_path):
+    """A trained attacker's run (here an untrained PPO saved as train/adversary.py saves it, on
+    the rate-form full-knowledge view) goes through the same check: exact split, Lemma 2."""
+    from stable_baselines3 import PPO
+
+    from rhpc_env.config import load_config
+    from rhpc_env.envs.core import EnvOptions
+    from rhpc_env.envs.vector import RHPCVecEnv
+    from rhpc_env.evaluation import save_options
+
+    opts = EnvOptions(knowledge="full", rate_form=True, phi_max=0.02)
+    venv = RHPCVecEnv(1, "islanded", role="attacker", infos="minimal", knowledge="full",
+                      rate_form=True, phi_max=0.02)
+    path = tmp_path / "model.zip"
+    PPO("MlpPolicy", venv, n_steps=8, batch_size=8, device="cpu").save(path)
+    save_options(path, opts, role="attacker")
+    cfg = load_config("islanded").replace(physics="dynamic", episode_steps=260)
+    traj = st.record_learned_attacker(cfg, path, [0, 1])
+    assert traj.batch == 4 and traj.steps == 260  # two attacked rows and their twins
+    summ = st.summarise(st.analyse(traj, lyapunov=False))
+    assert summ["split_residual"] < 1e-12 and summ["lemma2_holds"]
+    assert summ["phi_att_max"] > 0  # the injections act from t = 2 s

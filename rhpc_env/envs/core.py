@@ -440,6 +440,7 @@ class RHPCCore:
 
         self.rngs: list[np.random.Generator | None] = [None] * b
         self.state: sim.SimState | None = None
+        self.last_info: sim.StepInfo | None = None  # the last step's, for analyses
         self._kind = np.zeros(b, dtype=np.int64)
 
     # ----------------------------------------------------------------------------------------
@@ -572,6 +573,7 @@ class RHPCCore:
             kind_r = np.concatenate([self._kind, self._kind]) if self.twin else self._kind
             state = dataclasses.replace(state, attack=AttackSuite.with_kinds(state.attack, kind_r))
         self.state = state
+        self.last_info = None
         self._reset_slots(mask, full)
         self._reset_source(mask, full)
 
@@ -677,6 +679,7 @@ class RHPCCore:
         with self._blas:
             state, info = sim.step(self.params, self.state, injection=injection, sigma=sigma)
         self.state = state
+        self.last_info = info
         al = info.alarms
         src = self._src = _Source(
             fresh=info.fresh[:b], delivered=info.delivered[:b], used=info.used[:b],
