@@ -27,10 +27,11 @@ baseline is our step plus runpp: conservative by ~1 %), and the vector env at B 
 (``gymnasium.make_vec``, the attacker's view); each the best of ``REPEATS`` blocks of steps.
 Prints a breakdown of the single step (power flow, protocol, cyber layer, API wrappers;
 cProfile shares) and, with ``--json``, ``steps_per_s_single``,
-``speedup_vs_pandapower_step``, ``env_steps_per_s_vec256``. ``--physics dynamic`` runs the
-scenario's RMS model instead of the power flow (``physics: dynamic``; the breakdown's "power
-flow" is then the dynamics step, and the pandapower baseline, a power-flow one, is skipped:
-null). ``core --physics`` likewise. ``--substeps N`` and ``--scheme heun|rk4`` (env and core)
+``speedup_vs_pandapower_step``, ``env_steps_per_s_vec256``. ``--physics dynamic`` (the
+scenarios' default) runs the RMS model instead of the power flow (the breakdown's "power flow"
+is then the dynamics step, and the pandapower baseline runs ``pp.runpp`` once per network solve
+of the step, each GFM an internal bus at its E behind j X_c: :func:`_runpp_dynamics`).
+``core --physics`` likewise. ``--substeps N`` and ``--scheme heun|rk4`` (env and core)
 override the scenario's ``dynamics`` section, to time other integrator settings.
 
 ``env`` also times our dynamic model against ANDES's time-domain simulation (``speedup_vs_andes``,
@@ -258,7 +259,7 @@ def _scenario(physics: str, dynamics: dict | None = None) -> ScenarioConfig:
     return cfg
 
 
-def bench_core(repeats: int = 3, physics: str = "quasi_static",
+def bench_core(repeats: int = 3, physics: str = ScenarioConfig.physics,
                dynamics: dict | None = None) -> dict:
     """Core-step microseconds at every batch of ``CORE_BATCHES``, hold and LSTM (best of the
     ``repeats`` medians: the machine may be shared)."""
@@ -372,10 +373,54 @@ def _runpp_solver(cfg: ScenarioConfig) -> Callable:
     return solve
 
 
+def _runpp_dynamics(cfg: ScenarioConfig, model) -> Callable:
+    """``dynamics.step`` that also runs ``pp.runpp`` as many times per row as the step solves
+    the network (``substeps`` x stages + 1), as a pandapower-based RMS env would at each stage:
+    each GFM an internal bus at its E (an ext_grid) behind an impedance j X_c, the PCC an
+    ext_grid grid-connected, loads and GFLs at the step's values, warm-started between stages
+    (``init="results"``). The fast step keeps the semantics (tests/test_dynamics.py checks the
+    two networks agree to 1e-6)."""
+    import pandapower as pp
+
+    from rhpc_env.grid import dynamics
+
+    net = make_net(cfg)
+    net.ext_grid.drop(net.ext_grid.index, inplace=True)
+    net.sgen.loc[model.gfm_dg, ["p_mw", "q_mvar"]] = 0.0
+    if not model.islanded:
+        pp.create_ext_grid(net, model.slack, vm_pu=cfg.network.slack_vm_pu, va_degree=0.0)
+    grids = []
+    for g, i in enumerate(model.gfm_dg):
+        inner = pp.create_bus(net, vn_kv=net.bus.vn_kv.iloc[0])
+        pp.create_impedance(net, inner, cfg.dgs[i].bus, rft_pu=0.0, xft_pu=model.x_c[g],
+                            sn_mva=net.sn_mva)
+        grids.append(pp.create_ext_grid(net, inner))
+    stages = 4 if cfg.dynamics.scheme == "rk4" else 2
+    solves = cfg.dynamics.substeps * stages + 1
+    load_bus = net.load.bus.values
+    fast = dynamics.step
+
+    def step(m, state, p_load, q_load, p_set, q_set):
+        new, out = fast(m, state, p_load, q_load, p_set, q_set)
+        for row in range(len(p_load)):
+            net.load["p_mw"] = p_load[row, load_bus]
+            net.load["q_mvar"] = q_load[row, load_bus]
+            net.sgen.loc[model.gfl_dg, "p_mw"] = out.p_dg_mw[row, model.gfl_dg]
+            net.sgen.loc[model.gfl_dg, "q_mvar"] = out.q_dg_mvar[row, model.gfl_dg]
+            net.ext_grid.loc[grids, "vm_pu"] = np.abs(out.e[row])
+            net.ext_grid.loc[grids, "va_degree"] = np.degrees(np.angle(out.e[row]))
+            for k in range(solves):
+                pp.runpp(net, init="auto" if k == 0 else "results", numba=True)
+        return new, out
+
+    return step
+
+
 def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
-              seed: int = 0, physics: str = "quasi_static", dynamics: dict | None = None) -> dict:
+              seed: int = 0, physics: str = ScenarioConfig.physics,
+              dynamics: dict | None = None) -> dict:
     """Single-env steps/s (PettingZoo parallel API, both agents, twin, LSTM, detectors), the
-    same step with ``pp.runpp`` per power flow (quasi-static only), and env-steps/s of the
+    same step with ``pp.runpp`` per network solve, and env-steps/s of the
     vector env at B = 256."""
     import gymnasium
 
@@ -391,13 +436,17 @@ def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
     shares = _breakdown(env, min(steps, 1000), rng)
     baseline_s = None
     if physics == "quasi_static":
-        original = sim.solve
-        sim.solve = _runpp_solver(env.core.cfg)
-        try:
-            baseline_s = min(_parallel_rollout(env, baseline_steps // REPEATS, rng)
-                             for _ in range(REPEATS))
-        finally:
-            sim.solve = original
+        target, name, patched = sim, "solve", _runpp_solver(env.core.cfg)
+    else:
+        target, name = sim.dynamics, "step"
+        patched = _runpp_dynamics(env.core.cfg, env.core.params.dynamics)
+    original = getattr(target, name)
+    setattr(target, name, patched)
+    try:
+        baseline_s = min(_parallel_rollout(env, baseline_steps // REPEATS, rng)
+                         for _ in range(REPEATS))
+    finally:
+        setattr(target, name, original)
     vec = gymnasium.make_vec("RHPC-Islanded-v0", num_envs=256,
                              vectorization_mode="vector_entry_point", config=scenario)
     vec.reset(seed=seed)
@@ -463,13 +512,15 @@ def main(argv: list[str] | None = None) -> None:
     core = sub.add_parser("core", help="microseconds per simulator core step (B = 2, 512)")
     core.add_argument("--repeats", type=int, default=3, help="best of this many medians")
     core.add_argument("--json", action="store_true", help="print one JSON object")
-    core.add_argument("--physics", choices=PHYSICS, default="quasi_static")
+    core.add_argument("--physics", choices=PHYSICS, default=ScenarioConfig.physics,
+                      help=f"default {ScenarioConfig.physics}, the scenarios'")
     _dynamics_options(core)
     env = sub.add_parser("env", help="the full env step against a pandapower-per-step step")
     env.add_argument("--steps", type=int, default=3000, help="timed single-env steps")
     env.add_argument("--seed", type=int, default=0)
     env.add_argument("--json", action="store_true", help="print one JSON object")
-    env.add_argument("--physics", choices=PHYSICS, default="quasi_static")
+    env.add_argument("--physics", choices=PHYSICS, default=ScenarioConfig.physics,
+                     help=f"default {ScenarioConfig.physics}, the scenarios'")
     _dynamics_options(env)
     args = parser.parse_args(argv)
     overrides = {k: getattr(args, k) for k in ("substeps", "scheme")
