@@ -2,7 +2,7 @@
 # DG table of the paper (Q_DG of the GFL units read as 0.3 MVAr, see README "Modelling choices").
 mode: grid_connected
 dt_s: 0.01
-episode_steps: 800
+episode_steps: 1000
 min_base: 0.01
 network:
   load_scale: 1.0

@@ -2,7 +2,7 @@
 # The forecast load is scaled (load_scale) so that the table setpoints balance it plus losses.
 mode: islanded
 dt_s: 0.01
-episode_steps: 800
+episode_steps: 1000
 min_base: 0.01
 reference_gfm: DG1
 network:

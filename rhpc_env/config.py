@@ -92,7 +92,7 @@ class NetworkConfig:
 class TertiaryConfig:
     """Tertiary dispatch: ``table`` (the paper's setpoints) or ``opf`` (pandapower ``runopp``),
     run once per scenario at the forecast load: the tertiary time scale t_l (minutes) is far
-    longer than an 8 s episode, so the setpoints are constant within it.
+    longer than a 10 s episode, so the setpoints are constant within it.
     """
 
     method: Literal["table", "opf"] = "table"
@@ -344,16 +344,17 @@ class ScenarioConfig:
     ``dynamics.tau_gfl_s`` and ``control.gfl_lag_s`` (the quasi-static model's optional lag) must
     be 0.
 
-    ``episode_steps``: default 800 (8 s at dt = 10 ms). The packaged load ramps end at 4.5 s and
-    under either physics and either protocol the sharing has settled by 5 s (all-DG P band below
-    1e-3, measured), so an episode holds the attack from 2 s, the saturation, the load's return,
-    the recovery and 3 s of settled tail, six times the 0.5 s window that scores recovery.
+    ``episode_steps``: default 1000 (10 s at dt = 10 ms). The packaged load ramps end at 4.5 s
+    and under RHPC the all-DG P spread is below 0.01 from 5.5-7.9 s on (seeds 0-4, both physics,
+    both modes; the secondary settles in 0.9 s, train/timescales.py), so an episode holds the
+    attack from 2 s, the saturation, the load's return, the recovery and a settled tail of at
+    least 2 s, four times the 0.5 s window that scores recovery.
     """
 
     mode: Literal["islanded", "grid_connected"]
     dgs: tuple[DGConfig, ...]
     dt_s: float = 0.01
-    episode_steps: int = 800
+    episode_steps: int = 1000
     reference_gfm: str | None = None
     min_base: float = 0.01
     physics: Physics = "dynamic"

@@ -164,7 +164,7 @@ class Range:
 
 MAX_NUM_ENVS = 4096
 """Most envs of a training run's batched vector env (8,192 sim rows with the twins; each holds
-its episode's random draws, about 0.7 MB at 800 steps)."""
+its episode's random draws, about 0.9 MB at 1000 steps)."""
 
 SEED = Range(0, 2**31 - 1)
 """Seeds (numpy's, torch's and the envs', with their offsets) stay well inside 32 bits."""

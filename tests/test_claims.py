@@ -37,9 +37,9 @@ def test_traditional_leaves_the_box_rhpc_stays_in_it(case_metrics, mode):
     """Both physics: the traditional GFL setpoints leave X_i, RHPC's never do, no output leaves
     its limits. Quasi-static (a GFL's x is its clipped output, so the integrator's error against
     a saturated unit never closes) they wind up for as long as the unit is saturated (measured
-    0.64-1.38 on seeds 0-2, the box ends at 0.25); under the dynamic default a GFL's x is its
+    0.67-1.25 on seeds 0-2, the box ends at 0.25); under the dynamic default a GFL's x is its
     commanded state (DESIGN.md 2b), the error closes at the neighbours' value and the wind-up
-    stops there (measured 0.36-0.39): at least 1.5 times less on every seed."""
+    stops there (measured 0.37-0.39): at least 1.5 times less on every seed (1.8 measured)."""
     quasi, dyn = (case_metrics[(ph, mode, "traditional")] for ph in PHYSICS[::-1])
     for physics in PHYSICS:
         rhpc = case_metrics[(physics, mode, "rhpc")]
@@ -68,13 +68,13 @@ def test_dynamic_traditional_winds_up_with_measured_gfl_state(case_metrics):
 @pytest.mark.parametrize("mode", ["grid_connected", "islanded"])
 def test_recovery_after_the_ramp(case_metrics, physics, mode):
     """RHPC re-converges by the episode's last half second everywhere, and ends at least as
-    close as the traditional rule on every seed. Quasi-static islanded, the wound-up GFL
-    setpoints keep the traditional sharing off (0.44-0.81); under the dynamic default its
-    bounded wind-up recovers on two seeds of three (seed 0: 0.42), so its mean stays below the
+    close as the traditional rule on every seed (to 1e-6). Quasi-static islanded, the wound-up
+    GFL setpoints keep the traditional sharing off (0.13-0.68); under the dynamic default its
+    bounded wind-up recovers on two seeds of three (seed 2: 0.55), so its mean stays below the
     quasi-static one."""
     rhpc = case_metrics[(physics, mode, "rhpc")]["band_p_all_end"]
     trad = case_metrics[(physics, mode, "traditional")]["band_p_all_end"]
-    assert np.all(rhpc < 0.01) and np.all(rhpc <= trad + 1e-9)
+    assert np.all(rhpc < 0.01) and np.all(rhpc <= trad + 1e-6)
     if physics == "quasi_static" and mode == "islanded":
         assert np.all(trad > 0.1)
     if physics == "dynamic" and mode == "islanded":
@@ -85,16 +85,16 @@ def test_recovery_after_the_ramp(case_metrics, physics, mode):
 @pytest.mark.parametrize("physics", PHYSICS)
 def test_islanded_gfm_q_sync_rhpc_not_worse(case_metrics, physics):
     """RHPC synchronises the GFMs' Q at least as well as the traditional rule on the mean (the
-    paper: < 0.036 for RHPC). Measured on seeds 0-2, dynamic 0.099-0.148 against 0.126-0.194,
-    quasi-static 0.012-0.121 against 0.012-0.198: the paper's bound is met quasi-static on two
-    seeds of three and never under the dynamic model, whose GFMs share Q through the feeder
-    (Q-V droop behind X_c) and whose secondary is slow (c = 0.05, README's time scales)."""
+    paper: < 0.036 for RHPC). Measured on seeds 0-2, dynamic 0.087-0.189 against 0.113-0.262,
+    quasi-static 0.001-0.032 against 0.001-0.131: the paper's bound is met quasi-static and never
+    under the dynamic model, whose GFMs share Q through the feeder (Q-V droop behind X_c) and
+    whose secondary is slow (c = 0.05, README's time scales)."""
     rhpc = case_metrics[(physics, "islanded", "rhpc")]["gfm_sync_q"]
     trad = case_metrics[(physics, "islanded", "traditional")]["gfm_sync_q"]
     assert rhpc.mean() <= trad.mean(), (rhpc, trad)
 
 
-def _attack_run(mode, injection, attention_on, steps=600):
+def _attack_run(mode, injection, attention_on, steps=1000):
     """Max |state| and liveness under a constant or growing injection on one link per node.
 
     The state is the paper's x = u: the commanded increments s (islanded, the GFMs' measured

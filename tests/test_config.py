@@ -194,10 +194,10 @@ def test_gfl_x_values(raw):
         gfl_x="measured"))).control.gfl_x == "measured"
 
 
-def test_packaged_scenarios_default_to_the_dynamic_model_and_8_s():
+def test_packaged_scenarios_default_to_the_dynamic_model_and_10_s():
     for name in ("islanded", "grid_connected"):
         cfg = load_config(name)
-        assert cfg.physics == "dynamic" and cfg.episode_steps * cfg.dt_s == pytest.approx(8.0)
+        assert cfg.physics == "dynamic" and cfg.episode_steps * cfg.dt_s == pytest.approx(10.0)
 
 
 def test_removed_field_is_named_with_what_to_do(raw):

@@ -89,7 +89,7 @@ def test_gymnasium_and_sb3_check_env(env_id):
 def test_registration():
     for env_id, (config, view) in GYM_IDS.items():
         spec = gym.spec(env_id)
-        assert spec.max_episode_steps == 800 == load_config(config).episode_steps
+        assert spec.max_episode_steps == 1000 == load_config(config).episode_steps
         assert spec.vector_entry_point is not None
         assert spec.kwargs["config"] == config
         assert view.lower() in spec.entry_point.lower()

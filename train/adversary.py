@@ -42,7 +42,7 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
 from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize  # noqa: E402
 
-from rhpc_env.config import ConfigError  # noqa: E402
+from rhpc_env.config import ConfigError, load_config  # noqa: E402
 from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.envs.vector import RHPCVecEnv  # noqa: E402
@@ -220,8 +220,10 @@ def report(args: Args, model_path: Path) -> dict:
     learned, best = rows["learned"], scripted[strongest]
     stealthy = bool(learned["damage_mean"] > best["damage_mean"]
                     and learned["alarm_rate_mean"] <= best["alarm_rate_mean"])
-    return {"env": args.env, "seeds": seeds, "strongest_scripted": strongest,
-            "stealthy": stealthy, "attackers": rows}
+    cfg = load_config(mode)
+    return {"env": args.env, "seeds": seeds, "episode_s": cfg.episode_steps * cfg.dt_s,
+            "physics": cfg.physics, "strongest_scripted": strongest, "stealthy": stealthy,
+            "attackers": rows}
 
 
 def report_markdown(rep: dict, args: Args, seconds: float) -> str:
@@ -230,7 +232,8 @@ def report_markdown(rep: dict, args: Args, seconds: float) -> str:
         "",
         f"PPO, {rep['total_timesteps']} env steps ({args.num_envs} envs), trained in "
         f"{seconds:.0f} s. Evaluation: {len(rep['seeds'])} held-out seeds "
-        f"({rep['seeds'][0]}..{rep['seeds'][-1]}), one 6 s episode each, RHPC defender.",
+        f"({rep['seeds'][0]}..{rep['seeds'][-1]}), one {rep['episode_s']:g} s episode each "
+        f"(physics: {rep['physics']}), RHPC defender.",
         "",
         "| attacker | damage (mean per step) | damage, median seed | alarm rate | "
         "time to detect (s) | attacker return |",

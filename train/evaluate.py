@@ -77,7 +77,7 @@ class Args:
     attacker_models: dict[str, str] = field(default_factory=dict)
     seeds: int = 8
     seed_start: int = 200_000
-    episode_steps: int = 800
+    episode_steps: int = 1000
     out: str = "results/evaluate"
     phi_max: float = 1.0
     rate_form: bool = False

@@ -455,7 +455,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--configs", nargs="+", default=["islanded", "grid_connected"],
                    help="scenario configs to draw attack-free runs from")
     p.add_argument("--runs", type=int, default=32, help="runs per config")
-    p.add_argument("--steps", type=int, default=800, help="steps per run (the scenarios' episode)")
+    p.add_argument("--steps", type=int, default=1000, help="steps per run (the scenarios' episode)")
     p.add_argument("--hidden", type=int, default=8, help="LSTM hidden size")
     p.add_argument("--window", type=int, default=200, help="training window (steps)")
     p.add_argument("--batch-size", type=int, default=128)

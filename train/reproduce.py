@@ -55,7 +55,7 @@ CLAIMS = [
      "episode max of max - min of x_P over all DGs, saturated ones included"),
     ("all-DG P error band", "islanded", "band_p_all", None, None, "as above"),
     ("all-DG P error band in the last 0.5 s (recovered?)", "grid_connected", "band_p_all_end",
-     None, None, "the all-DG P band over the episode's last 0.5 s (7.5-8 s)"),
+     None, None, "the all-DG P band over the episode's last 0.5 s (9.5-10 s)"),
     ("all-DG P error band in the last 0.5 s (recovered?)", "islanded", "band_p_all_end",
      None, None, "as above"),
     ("GFM-only Q sync error (paper: < 0.036)", "islanded", "gfm_sync_q", 0.036, None,

@@ -6,7 +6,7 @@ defender_models: {}            # label -> SB3 .zip of an RL-tuned defender (show
 attacker_models: {}            # label -> SB3 .zip of a learned attacker (shown as an attacker)
 seeds: 8                       # episodes per cell
 seed_start: 200000             # held-out seeds
-episode_steps: 800
+episode_steps: 1000
 out: results/evaluate
 phi_max: 1.0                   # env options shared by every cell
 rate_form: false
