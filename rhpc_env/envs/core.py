@@ -68,6 +68,19 @@ _T_EPS = 1e-9
 _USE_CONFIG = "config"
 RESET_OPTIONS = ("attack",)
 """The keys of ``reset(options=...)`` the core reads (the vector envs add ``reset_mask``)."""
+INFO_MODES = ("full", "flat", "minimal")
+"""The front ends' ``info`` argument: "full" the nested dict of the spec, "flat" the same content
+one level deep with only numbers and numpy arrays (keys ``"grid.vm_pu"``, ``"reward_terms.band"``,
+``"attack_id"``), "minimal" an empty dict (the cheapest)."""
+TERM_NAMES = ("damage", "own_alarms", "energy", "band", "tracking", "freq", "false_alarms")
+"""Every reward term, in the (stable) order of the flat info."""
+
+
+def check_info_mode(mode: Any) -> str:
+    """``mode`` if it is one of :data:`INFO_MODES`, else a ValueError naming them."""
+    if mode not in INFO_MODES:
+        raise ValueError(f"info must be one of {list(INFO_MODES)}, got {mode!r}")
+    return mode
 
 
 @dataclass(frozen=True)
@@ -100,7 +113,10 @@ class EnvOptions:
             if key not in names:
                 close = difflib.get_close_matches(key, names, n=1)
                 hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise TypeError(f"unknown env option {key!r}{hint}; the options are {names}")
+                # Python's own wording first: libraries that probe optional keywords (TorchRL's
+                # GymEnv passes frameskip) match "unexpected keyword argument '<name>'".
+                raise TypeError(f"got an unexpected keyword argument {key!r}: unknown env option "
+                                f"{key!r}{hint}; the options are {names}")
         return cls(**kwargs)
 
     def __post_init__(self) -> None:
@@ -745,7 +761,7 @@ class RHPCCore:
             st.x[:b], st.act[:b], st.ref[:b], st.grid.freq_dev_hz[:b], 1.0 / opt.freq_scale_hz,
             src.used, self.adj, self.link_recv, self.link_send, *links, *time, low, high)
 
-    def info(self, row: int | None = None) -> dict[str, Any]:
+    def info(self, row: int | None = None, mode: str = "full") -> dict[str, Any]:
         """The batch info (every value an array with the env axis B first), or env ``row``'s
         (arrays of that env, scalars as Python bool / int / float / str); see the spec.
 
@@ -754,7 +770,14 @@ class RHPCCore:
         ``physics: dynamic`` "grid" also holds ``freq_hz``, ``delta_rad`` and
         ``current_limited`` (per GFM: frequency deviation, internal angle, current cap acting)
         and ``p_cmd_mw`` / ``q_cmd_mvar`` (per DG: the commands beside the measured outputs).
+
+        ``mode`` (:data:`INFO_MODES`): "full" this nested dict; "flat" the same values one
+        level deep (:meth:`flat_info`); "minimal" ``{}``.
         """
+        if mode == "flat":
+            return self.flat_info(row)
+        if mode == "minimal":
+            return {}
         st = self.state
         g = st.grid
         if row is None:
@@ -796,6 +819,34 @@ class RHPCCore:
             info["attack"] = self.suite.names_array[self._kind] if row is None else \
                 names[self._kind[r]]
         return info
+
+    def flat_info(self, row: int | None = None) -> dict[str, Any]:
+        """The info of :meth:`info` one level deep, with only numbers and numpy arrays.
+
+        The nested dicts' entries become ``"<dict>.<key>"`` (``"grid.vm_pu"``,
+        ``"reward_terms.band"``, in :data:`TERM_NAMES` order); the scripted attack's name
+        becomes ``"attack_id"``, its index in ``core.suite.names``. An env's scalars are numpy
+        scalars (``np.float64``, ``np.int64``, ``np.bool_``: every value has a ``dtype``, which
+        TorchRL's info reader reads); the batch's values are arrays with the env axis first.
+        The keys and their order are fixed at construction (the same at reset and at every
+        step), which is what TorchRL's, skrl's and Tianshou's info readers need.
+        """
+        nested = self.info(row)
+        out: dict[str, Any] = {}
+        for key, value in nested.items():
+            if key == "reward_terms":
+                out.update((f"{key}.{k}", value[k]) for k in TERM_NAMES if k in value)
+            elif isinstance(value, dict):
+                out.update((f"{key}.{k}", v) for k, v in value.items())
+            elif key == "attack":
+                out["attack_id"] = self._kind.copy() if row is None else self._kind[row]
+            else:
+                out[key] = value
+        if row is not None:
+            for key, value in out.items():
+                if not isinstance(value, np.ndarray):
+                    out[key] = np.asarray(value)[()]  # Python bool / int / float -> numpy
+        return out
 
     def render_row(self, row: int = 0) -> dict[str, Any]:
         """What the renderer records for env ``row`` at the current step."""
@@ -851,8 +902,10 @@ __all__ = [
     "OBS_CLIP",
     "PHI_CAP",
     "RESET_OPTIONS",
+    "INFO_MODES",
     "ROLES",
     "TERM_CLIP",
+    "TERM_NAMES",
     "LINK_FIELDS",
     "EnvOptions",
     "Field",
@@ -860,6 +913,7 @@ __all__ = [
     "RHPCCore",
     "action_to_sigma",
     "cached_params",
+    "check_info_mode",
     "flat_action",
     "reset_options",
     "resolve_config",

@@ -13,7 +13,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.envs.core import ROLES, EnvOptions, RHPCCore
+from rhpc_env.envs.core import ROLES, EnvOptions, RHPCCore, check_info_mode
 
 
 class RHPCParallelEnv(ParallelEnv):
@@ -160,7 +160,8 @@ class RHPCParallelEnv(ParallelEnv):
 
     * termination: a power flow fails to converge (``info["powerflow_converged"]`` False;
       the state is frozen at the last converged step). Nothing raises inside ``step``.
-    * truncation: after ``episode_steps`` steps (the scenario's, 800 = 8 s, or the argument).
+    * truncation: after ``episode_steps`` steps (the scenario's, 1000 = 10 s, or the argument;
+      ``max_cycles`` is PettingZoo's name for it and sets it; ``env.core.T`` reads it).
     Both agents end together; ``agents`` is then empty and ``step`` raises until ``reset``.
 
     ## Info (every agent, the same content; the nested dicts are shared between the agents)
@@ -173,12 +174,28 @@ class RHPCParallelEnv(ParallelEnv):
     ``compromised`` (N, N) bool; ``phi`` (N, N, 2) the injection applied this step (scripted or
     learned); ``attack`` (name of the scripted attack, when one is drawn).
 
+    ``info="flat"`` gives the same values one level deep, only numpy arrays and numpy scalars
+    (``np.float64``, ``np.int64``, ``np.bool_``): what TorchRL's ``PettingZooWrapper`` and
+    ``GymEnv``, skrl and Tianshou turn into tensors without a wrapper. The nested entries become
+    ``"grid.vm_pu"``, ..., ``"grid.converged"``, ``"reward_terms.damage"``, ... (in the order
+    damage, own_alarms, energy, band, tracking, freq, false_alarms, those that exist), and
+    ``attack`` becomes ``"attack_id"`` (the index of the scripted attack in
+    ``env.core.suite.names``). Its keys are fixed at construction: the same at reset and at
+    every step. ``info="minimal"`` gives ``{}`` (the cheapest: nothing is gathered).
+
     ## Arguments
 
     ``config``: a packaged scenario name ("islanded", "grid_connected"), a YAML path or a
     :class:`rhpc_env.config.ScenarioConfig`. ``agents``: the learning roles (default both).
     ``render_mode``: None, "rgb_array" or "human" (a matplotlib figure of the episode so far:
-    increments, DG outputs, attention weights, alarms). Keyword options
+    increments, DG outputs, attention weights, alarms; ``metadata["render_fps"]`` 10, which a
+    frame of a full episode keeps: the figure and its artists are made once and updated).
+    ``info``: "full" (default, the nested dict above), "flat" or "minimal" (see Info).
+    ``max_cycles``: PettingZoo's name for ``episode_steps`` (``pettingzoo.test.max_cycles_test``
+    and ``pettingzoo.make(..., max_cycles=...)`` pass it); giving both with different values is
+    a ValueError. A learning attacker needs a step that its injections act on: ``max_cycles``
+    (or ``episode_steps``) must exceed ``fdi.start_s`` / dt (200 steps in the packaged scenarios),
+    else the constructor raises :class:`rhpc_env.errors.ConfigError`. Keyword options
     (:class:`rhpc_env.envs.core.EnvOptions`):
 
     | option            | default  | meaning                                                   |
@@ -190,7 +207,7 @@ class RHPCParallelEnv(ParallelEnv):
     | compromised_links | "config" | fixed list of (sender, receiver) names, None = drawn at    |
     |                   |          | reset (per_node per receiver), "config" = fdi.links        |
     | per_node          | None     | drawn links per receiver (None: fdi.per_node)              |
-    | episode_steps     | None     | episode length T (None: the config's, 800)                 |
+    | episode_steps     | None     | episode length T (None: the config's, 1000)                |
     | phi_max           | 1.0      | injection scale (x units)                                  |
     | rate_form         | False    | attacker actions are increments of phi                     |
     | knowledge         | "links"  | attacker sees its links only, or "full" (adds x, act, ref) |
@@ -211,7 +228,13 @@ class RHPCParallelEnv(ParallelEnv):
 
     ## Version history
 
-    * v0: initial version (rhpc-env 0.1.0).
+    * v0: initial version (rhpc-env 0.1.0, not released yet: changed in place). Changed within
+      v0, so that results before it are not comparable: the scenarios' default physics became
+      the dynamic RMS model (was quasi-static), episodes 10 s (were 6 s), the secondary step
+      size c = 0.05 (was 0.3) and the GFL lag 50 ms (``physics: quasi_static`` with c = 0.3
+      and ``episode_steps: 600`` gives the old dynamics back). Added within v0 (observations,
+      rewards and dynamics unchanged): the ``info`` argument ("flat", "minimal") and
+      ``max_cycles``.
     """
 
     metadata = {
@@ -227,6 +250,8 @@ class RHPCParallelEnv(ParallelEnv):
         *,
         agents: tuple[str, ...] | list[str] = ROLES,
         render_mode: str | None = None,
+        info: str = "full",
+        max_cycles: int | None = None,
         **options: Any,
     ) -> None:
         unknown = [a for a in agents if a not in ROLES]
@@ -235,6 +260,13 @@ class RHPCParallelEnv(ParallelEnv):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
+        self.info_mode = check_info_mode(info)
+        if max_cycles is not None:
+            steps = options.get("episode_steps")
+            if steps is not None and int(steps) != int(max_cycles):
+                raise ValueError(f"max_cycles = {max_cycles} and episode_steps = {steps} are the "
+                                 "same setting (the episode length): give one of them")
+            options["episode_steps"] = int(max_cycles)
         self.core = RHPCCore(config, 1, learners=tuple(agents),
                              options=EnvOptions.from_kwargs(**options))
         self.possible_agents = list(self.core.learners)
@@ -313,7 +345,7 @@ class RHPCParallelEnv(ParallelEnv):
         return {a: self.core.observe(a)[0] for a in self.possible_agents}
 
     def _infos(self) -> dict[str, dict[str, Any]]:
-        info = self.core.info(0)
+        info = self.core.info(0, self.info_mode)
         return {a: dict(info) for a in self.possible_agents}
 
     def render(self) -> np.ndarray | None:

@@ -1,7 +1,7 @@
 """Registration of the environments with Gymnasium and PettingZoo (run by ``import rhpc_env``).
 
 Gymnasium (``gymnasium.make(id)`` / ``gymnasium.make_vec(id, num_envs=N,
-vectorization_mode="vector_entry_point")``), each with ``max_episode_steps=800`` (the scenarios'
+vectorization_mode="vector_entry_point")``), each with ``max_episode_steps=1000`` (the scenarios'
 T, ``ScenarioConfig.episode_steps``; the one time limit) and a ``vector_entry_point`` over the
 batched core:
 
@@ -14,8 +14,20 @@ batched core:
 
 PettingZoo 1.27 has a registry (``pettingzoo.make("parallel" | "aec", id)``): ``RHPC-Islanded-v0``
 and ``RHPC-GridConnected-v0`` in both its parallel and AEC registries (the two-agent env; the
-PettingZoo env truncates itself at ``episode_steps``, so no ``max_cycles`` is registered).
+PettingZoo env truncates itself at ``episode_steps``, so no ``max_cycles`` is registered;
+``pettingzoo.make(kind, id, max_cycles=N)`` passes N, the env's name for ``episode_steps``).
 Registering twice is a no-op.
+
+Without ``import rhpc_env``. Gymnasium 1.x (the project's range) has no plugin loader: its
+``gymnasium.make`` only knows ids registered in the running process. Its replacement, the
+module prefix, needs nothing else: ``gymnasium.make("rhpc_env:RHPC-Islanded-v0")`` (and
+``make_vec``) imports ``rhpc_env`` first, in whatever process makes the env: RLlib's env
+runners (``config.environment("rhpc_env:RHPC-Islanded-v0")``), ``AsyncVectorEnv`` workers,
+TorchRL's ``GymEnv("rhpc_env:RHPC-Islanded-v0")``. (No ``gymnasium.envs`` entry point is
+declared: Gymnasium 0.26-0.29 called one at import, 1.0 removed that loader, so on the supported
+versions it would be dead.) PettingZoo's registry (1.27, 1.28) reads no
+entry points and has no module prefix: ``import rhpc_env`` before ``pettingzoo.make``, or call
+``rhpc_env.parallel_env(...)``.
 """
 
 from __future__ import annotations
@@ -38,7 +50,13 @@ PETTINGZOO_IDS: dict[str, str] = {
 
 
 def register_envs() -> None:
-    """Register every id above (idempotent)."""
+    """Register every id above, Gymnasium's and PettingZoo's (idempotent)."""
+    register_gymnasium_envs()
+    register_pettingzoo_envs()
+
+
+def register_gymnasium_envs() -> None:
+    """Register the Gymnasium ids (idempotent)."""
     import gymnasium
 
     for env_id, (config, view) in GYM_IDS.items():
@@ -51,6 +69,10 @@ def register_envs() -> None:
             max_episode_steps=EPISODE_STEPS,
             kwargs={"config": config},
         )
+
+
+def register_pettingzoo_envs() -> None:
+    """Register the PettingZoo ids where PettingZoo has a registry (idempotent)."""
     try:
         import pettingzoo
     except ImportError:  # pragma: no cover - pettingzoo is a dependency
@@ -68,4 +90,11 @@ def register_envs() -> None:
                      kwargs={"config": config})
 
 
-__all__ = ["EPISODE_STEPS", "GYM_IDS", "PETTINGZOO_IDS", "register_envs"]
+__all__ = [
+    "EPISODE_STEPS",
+    "GYM_IDS",
+    "PETTINGZOO_IDS",
+    "register_envs",
+    "register_gymnasium_envs",
+    "register_pettingzoo_envs",
+]

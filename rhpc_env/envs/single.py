@@ -9,14 +9,18 @@
 
 Spaces, rewards, info and options are those of the agent of the same name in
 :class:`rhpc_env.envs.parallel.RHPCParallelEnv` (its docstring is the spec); both views are the
-batched core with B = 1.
+batched core with B = 1. ``info``: "full" (default, the spec's nested dict), "flat" (one level,
+only numpy arrays and scalars: ``"grid.vm_pu"``, ``"reward_terms.damage"``, ``"attack_id"``, ...;
+for TorchRL, skrl, Tianshou) or "minimal" (``{}``), e.g. ``gymnasium.make(id, info="flat")``.
 
 Episode end: ``terminated`` when a power flow fails (``info["powerflow_converged"]`` False).
-The time limit is the registered ``max_episode_steps`` (800 = the scenarios' T): these views
+The time limit is the registered ``max_episode_steps`` (1000 = the scenarios' T): these views
 never truncate by themselves, Gymnasium's ``TimeLimit`` does. Stepping past the scenario's
 ``episode_steps`` (without the wrapper, or with a larger limit) continues with the scenario's
-last random draws held and the time feature at 1; a warning says so at reset when the spec's
-limit exceeds the scenario's horizon. For short episodes pass both, e.g.
+last random draws held and the time feature at 1. A warning says so once per env: at reset
+when the env's own spec has a larger ``max_episode_steps``, else at the first step past the
+horizon (``gymnasium.make(id, max_episode_steps=...)`` puts its limit on the ``TimeLimit``
+wrapper only, out of the env's sight). For short episodes pass both, e.g.
 ``gymnasium.make(id, episode_steps=60, max_episode_steps=60)``.
 """
 
@@ -29,7 +33,7 @@ import gymnasium as gym
 import numpy as np
 
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.envs.core import EnvOptions, RHPCCore
+from rhpc_env.envs.core import EnvOptions, RHPCCore, check_info_mode
 
 
 class _RoleEnv(gym.Env):
@@ -43,11 +47,13 @@ class _RoleEnv(gym.Env):
         self,
         config: str | Path | ScenarioConfig = "islanded",
         render_mode: str | None = None,
+        info: str = "full",
         **options: Any,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
+        self.info_mode = check_info_mode(info)
         opts = EnvOptions.from_kwargs(**{**self.default_options, **options})
         self.core = RHPCCore(config, 1, learners=(self.role,), options=opts)
         self.observation_space = self.core.observation_spaces[self.role]
@@ -69,7 +75,7 @@ class _RoleEnv(gym.Env):
         self.core.reset(options)
         if self._renderer is not None:
             self._renderer.reset()
-        return self.core.observe(self.role)[0], self.core.info(0)
+        return self.core.observe(self.role)[0], self.core.info(0, self.info_mode)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self.role == "attacker":
@@ -77,9 +83,12 @@ class _RoleEnv(gym.Env):
         else:
             rewards, terminated, _ = self.core.step(defender_action=action)
         obs = self.core.observe(self.role)[0]
-        info = self.core.info(0)
+        info = self.core.info(0, self.info_mode)
         if self._renderer is not None:
             self._renderer.record()
+        if not self._warned_horizon and self.core.state.k[0] > self.core.T:
+            self._warn_horizon(f"step {int(self.core.state.k[0])} is past the scenario's "
+                               f"episode_steps = {self.core.T}")
         return obs, float(rewards[self.role][0]), bool(terminated[0]), False, info
 
     def render(self) -> np.ndarray | None:
@@ -93,15 +102,20 @@ class _RoleEnv(gym.Env):
             self._renderer.close()
 
     def _check_horizon(self) -> None:
+        """Warn at reset when the env's own spec runs past the scenario's horizon."""
         spec = self.spec
         limit = getattr(spec, "max_episode_steps", None)
         if not self._warned_horizon and limit is not None and limit > self.core.T:
-            gym.logger.warn(
-                f"max_episode_steps = {limit} exceeds the scenario's episode_steps = "
-                f"{self.core.T}: past it the last random draws are held. Pass "
-                f"max_episode_steps={self.core.T} to gymnasium.make for matching episodes."
-            )
-            self._warned_horizon = True
+            self._warn_horizon(f"max_episode_steps = {limit} exceeds the scenario's "
+                               f"episode_steps = {self.core.T}")
+
+    def _warn_horizon(self, what: str) -> None:
+        gym.logger.warn(
+            f"{what}: past it the last random draws are held (and the time feature stays 1). "
+            f"Pass max_episode_steps={self.core.T} to gymnasium.make for matching episodes, or "
+            "episode_steps=N (with max_episode_steps=N) for other lengths."
+        )
+        self._warned_horizon = True
 
 
 class AttackerEnv(_RoleEnv):
@@ -112,9 +126,10 @@ class AttackerEnv(_RoleEnv):
     injections on the S compromised-link slots, scaled by ``phi_max``; NaN -> 0, +-inf and
     out-of-range values clipped). Reward: damage against the attack-free twin - lambda_alarm *
     alarms on its links - energy_cost * energy. Arguments: ``config`` (scenario name, YAML path
-    or ScenarioConfig), ``render_mode`` and the keyword options of the ParallelEnv.
+    or ScenarioConfig), ``render_mode``, ``info`` ("full", "flat", "minimal") and the keyword
+    options of the ParallelEnv.
 
-    Version history: v0, initial version.
+    Version history: v0, initial version (the ``info`` argument added within v0).
     """
 
     role = "attacker"
@@ -128,10 +143,10 @@ class DefenderEnv(_RoleEnv):
     ``sigma_per_node``, a = 0 being the scenario's sigma). Reward: -(error band of the active
     DGs + reference tracking error + |Delta f| / freq_scale_hz) - false_alarm_cost * false
     alarms. The attacker is one of ``attacks`` (default ``"suite"``: every packaged attack)
-    drawn per episode. Arguments: ``config``, ``render_mode`` and the ParallelEnv's keyword
-    options.
+    drawn per episode. Arguments: ``config``, ``render_mode``, ``info`` and the ParallelEnv's
+    keyword options.
 
-    Version history: v0, initial version.
+    Version history: v0, initial version (the ``info`` argument added within v0).
     """
 
     role = "defender"

@@ -13,12 +13,16 @@ with that seed (up to the power flow's ~1e-9 tolerance).
   ``info["final_obs"]`` / ``info["final_info"]`` (masks ``_final_obs`` / ``_final_info``);
   ``DISABLED``: no autoreset (restart members with ``reset(options={"reset_mask": mask})``,
   Gymnasium's convention). Truncation at ``max_episode_steps`` (make_vec passes the
-  registered 800; default: the scenario's ``episode_steps``). info is a dict of arrays with the
-  env axis first (the ParallelEnv's keys).
+  registered 1000; default: the scenario's ``episode_steps``). info is a dict of arrays with the
+  env axis first (the ParallelEnv's keys); ``info="flat"``: one level, only numpy arrays
+  (``"grid.vm_pu"`` (B, 33), ``"attack_id"`` (B,), ...), ``"minimal"``: ``{}`` (plus the
+  SAME_STEP ``final_*`` keys). Both classes derive from ``gymnasium.vector.VectorEnv`` directly
+  (their shared code is a plain mixin), so tools that look at the direct bases (skrl's
+  ``wrap_env``) see a Gymnasium vector env.
 * :class:`RHPCVecEnv`, a ``stable_baselines3.common.vec_env.VecEnv``: SB3's same-step
   autoreset with ``infos[b]["terminal_observation"]`` and ``infos[b]["TimeLimit.truncated"]``;
-  ``infos="full"`` gives every member its full info dict (the ParallelEnv's keys),
-  ``"minimal"`` only SB3's keys (faster at large B).
+  ``infos="full"`` gives every member its full info dict (the ParallelEnv's keys), ``"flat"``
+  the flat one, ``"minimal"`` only SB3's keys (faster at large B).
 """
 
 from __future__ import annotations
@@ -33,7 +37,14 @@ from gymnasium.vector.utils import batch_space
 from stable_baselines3.common.vec_env import VecEnv
 
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.envs.core import RESET_OPTIONS, EnvOptions, RHPCCore, reset_options
+from rhpc_env.envs.core import (
+    INFO_MODES,
+    RESET_OPTIONS,
+    EnvOptions,
+    RHPCCore,
+    check_info_mode,
+    reset_options,
+)
 
 
 def _seeds(seed: int | list[int | None] | None, n: int) -> list[int | None]:
@@ -68,8 +79,12 @@ def _warn_horizon(limit: int, horizon: int) -> None:
         )
 
 
-class _RoleVectorEnv(VectorEnv):
-    """One learning role, B members, over the batched core (see the module docstring)."""
+class _RoleVectorMixin:
+    """One learning role, B members, over the batched core (see the module docstring).
+
+    A plain mixin (not a VectorEnv): the public classes list it before ``VectorEnv`` as their
+    direct bases, so ``VectorEnv`` is a direct base of each (skrl's wrapper detection reads
+    ``__bases__``)."""
 
     role: str = ""
     default_options: dict[str, Any] = {}
@@ -82,8 +97,10 @@ class _RoleVectorEnv(VectorEnv):
         max_episode_steps: int | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         render_mode: str | None = None,
+        info: str = "full",
         **options: Any,
     ) -> None:
+        self.info_mode = check_info_mode(info)
         opts = EnvOptions.from_kwargs(**{**self.default_options, **options})
         self.core = RHPCCore(config, num_envs, learners=(self.role,), options=opts)
         self.num_envs = num_envs
@@ -127,7 +144,7 @@ class _RoleVectorEnv(VectorEnv):
             self._prev_done[:] = False
         if self._renderer is not None:
             self._renderer.reset()
-        return self.core.observe(self.role), self.core.info()
+        return self.core.observe(self.role), self.core.info(None, self.info_mode)
 
     def step(
         self, actions: Any
@@ -154,10 +171,10 @@ class _RoleVectorEnv(VectorEnv):
                 for b in np.flatnonzero(done):
                     final_obs[b] = last_obs[b]
                 final = {"final_obs": final_obs, "_final_obs": done,
-                         "final_info": core.info(), "_final_info": done}
+                         "final_info": core.info(None, self.info_mode), "_final_info": done}
                 core.reset_rows(done)
         obs = core.observe(self.role)
-        info = core.info()
+        info = core.info(None, self.info_mode)
         info.update(final)
         if self._renderer is not None:
             if core.state.k[0] == 0:
@@ -174,17 +191,19 @@ class _RoleVectorEnv(VectorEnv):
         return (self._renderer.render(),)
 
     def close_extras(self, **kwargs: Any) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
+        # getattr: VectorEnv.__del__ closes an env whose constructor raised (Gymnasium 1.2)
+        renderer = getattr(self, "_renderer", None)
+        if renderer is not None:
+            renderer.close()
 
 
-class AttackerVectorEnv(_RoleVectorEnv):
+class AttackerVectorEnv(_RoleVectorMixin, VectorEnv):
     """B attacker views (:class:`rhpc_env.envs.single.AttackerEnv`) in one batch."""
 
     role = "attacker"
 
 
-class DefenderVectorEnv(_RoleVectorEnv):
+class DefenderVectorEnv(_RoleVectorMixin, VectorEnv):
     """B defender views (:class:`rhpc_env.envs.single.DefenderEnv`) in one batch."""
 
     role = "defender"
@@ -209,14 +228,14 @@ class RHPCVecEnv(VecEnv):
         *,
         role: Literal["attacker", "defender"] = "attacker",
         max_episode_steps: int | None = None,
-        infos: Literal["full", "minimal"] = "full",
+        infos: Literal["full", "flat", "minimal"] = "full",
         render_mode: str | None = None,
         **options: Any,
     ) -> None:
         if role not in ("attacker", "defender"):
             raise ValueError(f"role must be 'attacker' or 'defender', got {role!r}")
-        if infos not in ("full", "minimal"):
-            raise ValueError(f"infos must be 'full' or 'minimal', got {infos!r}")
+        if infos not in INFO_MODES:
+            raise ValueError(f"infos must be one of {list(INFO_MODES)}, got {infos!r}")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         defaults = {"attacks": "suite"} if role == "defender" else {}
@@ -277,7 +296,7 @@ class RHPCVecEnv(VecEnv):
     def _infos(self) -> list[dict[str, Any]]:
         if self.infos_mode == "minimal":
             return [{} for _ in range(self.num_envs)]
-        return [self.core.info(b) for b in range(self.num_envs)]
+        return [self.core.info(b, self.infos_mode) for b in range(self.num_envs)]
 
     def close(self) -> None:
         if self._renderer is not None:
