@@ -318,3 +318,135 @@ def test_tianshou_vector_env_on_flat_info():
     obs, reward, terminated, truncated, info = venv.step(np.zeros((2, 10), np.float32))
     assert obs.shape == (2, 72) and reward.shape == (2,)
     assert_flat({k: v for k, v in info[0].items() if k != "env_id"})  # env_id: Tianshou's
+
+
+def test_torchrl_check_env_specs_and_100_step_rollouts():
+    """TorchRL's own checker on the flat-info PettingZoo env and on the vector id, then 100
+    steps of each (episodes of 12 steps: the resets happen inside the rollouts)."""
+    pytest.importorskip("torchrl", reason="TorchRL is optional (pip install torchrl)")
+    from torchrl.envs import GymEnv, PettingZooWrapper
+    from torchrl.envs.utils import check_env_specs
+
+    par = PettingZooWrapper(env=rhpc_env.parallel_env(short_cfg(), predictor=PRED, info="flat"))
+    check_env_specs(par)
+    td = par.rollout(100, break_when_any_done=False)
+    assert td.batch_size == (100,)
+    vec = GymEnv("RHPC-Islanded-v0", num_envs=4, config=short_cfg(), predictor=PRED,
+                 info="flat")
+    check_env_specs(vec)
+    td = vec.rollout(100, break_when_any_done=False)
+    assert td.batch_size == (4, 100)
+    assert np.isfinite(td["next", "reward"].numpy()).all()
+
+
+def test_skrl_ppo_trains_1000_steps_on_the_detected_vector_env():
+    """skrl's PPO on ``wrap_env`` of the registered vector env (automatic detection), 1,000
+    env steps over 4 envs, skrl's own models and trainer."""
+    pytest.importorskip("skrl", reason="skrl is optional (pip install skrl)")
+    import torch
+    from skrl.agents.torch.ppo import PPO, PPO_CFG
+    from skrl.envs.wrappers.torch import wrap_env
+    from skrl.memories.torch import RandomMemory
+    from skrl.models.torch import DeterministicMixin, GaussianMixin, Model
+    from skrl.trainers.torch import SequentialTrainer
+
+    class Policy(GaussianMixin, Model):
+        def __init__(self, obs, act, device):
+            Model.__init__(self, observation_space=obs, action_space=act, device=device)
+            GaussianMixin.__init__(self, clip_actions=True)
+            self.net = torch.nn.Sequential(torch.nn.Linear(self.num_observations, 32),
+                                           torch.nn.Tanh(),
+                                           torch.nn.Linear(32, self.num_actions))
+            self.log_std = torch.nn.Parameter(torch.zeros(self.num_actions))
+
+        def compute(self, inputs, role=""):
+            return self.net(inputs["observations"]), {"log_std": self.log_std}
+
+    class Value(DeterministicMixin, Model):
+        def __init__(self, obs, act, device):
+            Model.__init__(self, observation_space=obs, action_space=act, device=device)
+            DeterministicMixin.__init__(self)
+            self.net = torch.nn.Sequential(torch.nn.Linear(self.num_observations, 32),
+                                           torch.nn.Tanh(), torch.nn.Linear(32, 1))
+
+        def compute(self, inputs, role=""):
+            return self.net(inputs["observations"]), {}
+
+    torch.manual_seed(0)
+    venv = gym.make_vec("RHPC-Islanded-v0", num_envs=4, vectorization_mode="vector_entry_point",
+                        config=short_cfg(steps=50), predictor=PRED, info="flat",
+                        max_episode_steps=50)
+    env = wrap_env(venv, verbose=False)
+    assert type(env).__name__ == "GymnasiumWrapper"
+    models = {"policy": Policy(env.observation_space, env.action_space, env.device),
+              "value": Value(env.observation_space, env.action_space, env.device)}
+    cfg = PPO_CFG(rollouts=50, learning_epochs=2, mini_batches=2)
+    cfg.experiment.write_interval = 0
+    cfg.experiment.checkpoint_interval = 0
+    agent = PPO(models=models, memory=RandomMemory(memory_size=50, num_envs=4, device=env.device),
+                cfg=cfg, observation_space=env.observation_space,
+                action_space=env.action_space, device=env.device)
+    before = [p.detach().clone() for p in models["policy"].parameters()]
+    SequentialTrainer(cfg={"timesteps": 250, "headless": True, "disable_progressbar": True},
+                      env=env, agents=agent).train()  # 250 steps x 4 envs
+    after = list(models["policy"].parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(after, before, strict=True))
+
+
+def test_cleanrl_style_ppo_over_gymnasium_vector_2000_steps():
+    """A CleanRL-style PPO loop (one file, torch, ``gymnasium.make_vec``, next-step autoreset
+    handled as CleanRL does) for 2,000 env steps: 4 envs x 5 rollouts of 100 steps."""
+    import torch
+
+    torch.manual_seed(0)
+    envs = gym.make_vec("RHPC-Islanded-v0", num_envs=4, vectorization_mode="vector_entry_point",
+                        config=short_cfg(steps=60), predictor=PRED, info="minimal",
+                        max_episode_steps=60)
+    n_obs, n_act = envs.single_observation_space.shape[0], envs.single_action_space.shape[0]
+    actor = torch.nn.Sequential(torch.nn.Linear(n_obs, 32), torch.nn.Tanh(),
+                                torch.nn.Linear(32, n_act))
+    critic = torch.nn.Sequential(torch.nn.Linear(n_obs, 32), torch.nn.Tanh(),
+                                 torch.nn.Linear(32, 1))
+    log_std = torch.nn.Parameter(torch.zeros(n_act))
+    opt = torch.optim.Adam([*actor.parameters(), *critic.parameters(), log_std], lr=3e-4)
+    obs, _ = envs.reset(seed=0)
+    steps, t_roll, gamma, lam = 0, 100, 0.99, 0.95
+    while steps < 2000:
+        buf = {k: [] for k in ("obs", "act", "logp", "rew", "done", "val")}
+        for _ in range(t_roll):
+            o = torch.as_tensor(obs, dtype=torch.float32)
+            with torch.no_grad():
+                dist = torch.distributions.Normal(actor(o), log_std.exp())
+                act = dist.sample()
+                buf["logp"].append(dist.log_prob(act).sum(-1))
+                buf["val"].append(critic(o).squeeze(-1))
+            obs, rew, term, trunc, _ = envs.step(act.numpy())
+            buf["obs"].append(o)
+            buf["act"].append(act)
+            buf["rew"].append(torch.as_tensor(rew, dtype=torch.float32))
+            buf["done"].append(torch.as_tensor(term | trunc, dtype=torch.float32))
+            steps += envs.num_envs
+        with torch.no_grad():
+            nxt = critic(torch.as_tensor(obs, dtype=torch.float32)).squeeze(-1)
+        adv, last = torch.zeros(t_roll, envs.num_envs), torch.zeros(envs.num_envs)
+        for t in reversed(range(t_roll)):
+            v_next = nxt if t == t_roll - 1 else buf["val"][t + 1]
+            live = 1.0 - buf["done"][t]
+            delta = buf["rew"][t] + gamma * v_next * live - buf["val"][t]
+            last = delta + gamma * lam * live * last
+            adv[t] = last
+        o, a = torch.stack(buf["obs"]).flatten(0, 1), torch.stack(buf["act"]).flatten(0, 1)
+        logp_old = torch.stack(buf["logp"]).flatten()
+        ret = (adv + torch.stack(buf["val"])).flatten()
+        adv = adv.flatten()
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        for _ in range(2):
+            dist = torch.distributions.Normal(actor(o), log_std.exp())
+            ratio = (dist.log_prob(a).sum(-1) - logp_old).exp()
+            pg = -torch.min(ratio * adv, ratio.clamp(0.8, 1.2) * adv).mean()
+            loss = pg + 0.5 * (critic(o).squeeze(-1) - ret).pow(2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            assert torch.isfinite(loss)
+    assert steps == 2000
