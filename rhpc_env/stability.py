@@ -112,7 +112,7 @@ from typing import Any
 
 import numpy as np
 
-from rhpc_env import sim
+from rhpc_env import sim, studies
 from rhpc_env.atomic import atomic_save, atomic_write_bytes, atomic_write_json
 from rhpc_env.config import ScenarioConfig, load_config, packaged_names
 from rhpc_env.control.attention import broadcast_sigma, sanitize
@@ -266,15 +266,18 @@ def record_case(
     cfg: ScenarioConfig, seeds: Sequence[int], predictor: str | None = None,
     sigma: np.ndarray | None = None,
 ) -> Trajectory:
-    """Run ``cfg`` for every seed (one batch, as :func:`rhpc_env.studies.run_case`) and record."""
-    params = sim.make_params(cfg, predictor=predictor)
-    state = sim.reset(params, sim.rngs_from_seeds(seeds))
-    rec = Recorder(params, state)
-    for _ in range(cfg.episode_steps):
-        state, info = sim.step(params, state, sigma=sigma)
-        rec.add(state, info, sigma)
-    return rec.trajectory(mode=cfg.mode, physics=cfg.physics, protocol=cfg.control.protocol,
-                          attack=cfg.fdi.attack, load=cfg.load.profile, seeds=list(seeds))
+    """Run ``cfg`` for every seed (one batch, :func:`rhpc_env.studies.run_case`) and record."""
+    run = studies.run_case(cfg, seeds, predictor, sigma, recorder=Recorder)
+    return case_trajectory(run, seeds)
+
+
+def case_trajectory(run: studies.CaseRun, seeds: Sequence[int]) -> Trajectory:
+    """The trajectory a case run's :class:`Recorder` (``run_case(..., recorder=Recorder)``)
+    recorded, with the case's description."""
+    cfg = run.cfg
+    return run.recording.trajectory(mode=cfg.mode, physics=cfg.physics,
+                                    protocol=cfg.control.protocol, attack=cfg.fdi.attack,
+                                    load=cfg.load.profile, seeds=list(seeds))
 
 
 def record_learned_attacker(
@@ -971,10 +974,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         cfg = load_config(args.mode).replace(physics=args.physics)
         traj = record_learned_attacker(cfg, args.attacker_model, args.seeds)
     else:
-        from rhpc_env.studies import case_study_config
-
         attack = None if args.attack in ("none", "None", "") else args.attack
-        cfg = case_study_config(args.mode, args.protocol, attack=attack, physics=args.physics)
+        cfg = studies.case_study_config(args.mode, args.protocol, attack=attack,
+                                        physics=args.physics)
         if args.ou_rate is not None:
             cfg = with_ou_load(cfg, args.ou_rate)
         traj = record_case(cfg, args.seeds, predictor=args.predictor)

@@ -18,8 +18,9 @@ is clipped while its setpoint winds up. Both protocols are thus scored on the sa
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -70,6 +71,7 @@ class CaseRun:
     weights: np.ndarray  # (B, T + 1, N, N) attention weights (softmax over all neighbours)
     compromised: np.ndarray  # (B, N, N)
     alive: np.ndarray  # (B,)
+    recording: Any = None  # what ``run_case``'s ``recorder`` recorded (None without one)
 
     @property
     def saturated(self) -> np.ndarray:
@@ -102,10 +104,15 @@ def load_drop_s(cfg: ScenarioConfig) -> float:
 def run_case(
     cfg: ScenarioConfig, seeds: Sequence[int], predictor: str | None = None,
     sigma: np.ndarray | None = None,
+    recorder: Callable[[sim.SimParams, sim.SimState], Any] | None = None,
 ) -> CaseRun:
-    """Simulate ``cfg`` for each seed (one batch) over its episode and record everything."""
+    """Simulate ``cfg`` for each seed (one batch) over its episode and record everything.
+
+    ``recorder(params, state)`` (e.g. :class:`rhpc_env.stability.Recorder`) is built after the
+    reset and given ``add(state, info, sigma)`` after every step; it is ``CaseRun.recording``."""
     params = sim.make_params(cfg, predictor=predictor)
     state = sim.reset(params, sim.rngs_from_seeds(seeds))
+    extra = None if recorder is None else recorder(params, state)
     batch, n = len(seeds), cfg.n_dg
     rec: dict[str, list] = {k: [] for k in (
         "x", "s", "ref", "p", "q", "pc", "qc", "pp", "qp", "f", "fg", "alarms", "chi2", "cusum",
@@ -138,6 +145,8 @@ def run_case(
     for _ in range(cfg.episode_steps):
         state, info = sim.step(params, state, sigma=sigma)
         record(state, info)
+        if extra is not None:
+            extra.add(state, info, sigma)
     arr = {k: np.stack(v, axis=1) for k, v in rec.items()}
     return CaseRun(
         cfg=cfg, params=params, t=np.arange(cfg.episode_steps + 1) * cfg.dt_s,
@@ -147,7 +156,7 @@ def run_case(
         load_p_mw=state.load_path[:, :, 0], load_q_mvar=state.load_path[:, :, 1],
         freq_hz=arr["f"], freq_gfm_hz=arr["fg"], alarms=arr["alarms"],
         alarms_by={k: arr[k] for k in ("chi2", "cusum", "attention")}, weights=arr["w"],
-        compromised=state.compromised, alive=state.alive,
+        compromised=state.compromised, alive=state.alive, recording=extra,
     )
 
 

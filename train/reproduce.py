@@ -247,16 +247,23 @@ def plot_dynamics(runs: dict[str, studies.CaseRun], mode: str, path: Path) -> No
 
 
 def run_physics(physics: str, seeds: list[int], predictor: str | None, out: Path,
-                suffix: str) -> list[dict]:
-    """The four case studies and the attack-free detector runs under ``physics``; figures."""
-    metrics = {}
+                suffix: str) -> tuple[list[dict], list[dict]]:
+    """The four case studies and the attack-free detector runs under ``physics``; figures.
+    Returns the claims rows and the stability rows (Lemma 2 and Theorem 1 checked on the same
+    case-study runs, :mod:`rhpc_env.stability`; the figure of the islanded RHPC case for the
+    unsuffixed physics)."""
+    metrics, stab = {}, []
     for mode in MODES:
         runs = {}
         for protocol in PROTOCOLS:
             run = studies.run_case(studies.case_study_config(mode, protocol, physics=physics),
-                                   seeds, predictor=predictor)
+                                   seeds, predictor=predictor, recorder=stability.Recorder)
             runs[protocol] = run
             metrics[(mode, protocol)] = studies.case_metrics(run)
+            an = stability.analyse(stability.case_trajectory(run, seeds))
+            stab.append(stability.summarise(an))
+            if protocol == "rhpc" and mode == "islanded" and not suffix:
+                stability.plot(an, out / "stability_islanded_rhpc.png")
             label = "with activation (RHPC)" if protocol == "rhpc" else "without activation"
             plot_case(run, f"{mode.replace('_', '-')}, {label} (physics: {physics})",
                       out / f"{mode}_{protocol}{suffix}.png")
@@ -274,24 +281,7 @@ def run_physics(physics: str, seeds: list[int], predictor: str | None, out: Path
             studies.case_study_config(mode, p, attack=None, physics=physics), seeds,
             predictor=predictor)) for p in PROTOCOLS}
         rows += false_alarm_rows(mode, physics, rates)
-    return rows
-
-
-def stability_section(physics: list[str], seeds: list[int], predictor: str | None,
-                      out: Path) -> list[dict]:
-    """Lemma 2 and Theorem 1 checked on the four case studies under each physics model
-    (:mod:`rhpc_env.stability`); the figure of the islanded RHPC case (first physics)."""
-    rows = []
-    for ph in physics:
-        for mode in MODES:
-            for protocol in PROTOCOLS:
-                cfg = studies.case_study_config(mode, protocol, physics=ph)
-                traj = stability.record_case(cfg, seeds, predictor)
-                an = stability.analyse(traj)
-                rows.append(stability.summarise(an))
-                if (ph, mode, protocol) == (physics[0], "islanded", "rhpc"):
-                    stability.plot(an, out / "stability_islanded_rhpc.png")
-    return rows
+    return rows, stab
 
 
 def stability_markdown(rows: list[dict], seeds: int) -> str:
@@ -324,13 +314,15 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     seeds = list(range(args.seeds))
     physics = list(dict.fromkeys(args.physics))
-    rows = []
+    rows, stab = [], []
     for i, ph in enumerate(physics):
-        rows += run_physics(ph, seeds, args.predictor, args.out, "" if i == 0 else f"_{ph}")
+        claims, checks = run_physics(ph, seeds, args.predictor, args.out,
+                                     "" if i == 0 else f"_{ph}")
+        rows += claims
+        stab += checks
     atomic_write_bytes(args.out / "claims.json", json.dumps(rows, indent=2).encode())
     atomic_write_bytes(args.out / "claims.md", claims_markdown(rows, len(seeds)).encode())
     print(claims_markdown(rows, len(seeds)))
-    stab = stability_section(physics, seeds, args.predictor, args.out)
     atomic_write_bytes(args.out / "stability.json", json.dumps(stab, indent=2).encode())
     atomic_write_bytes(args.out / "stability.md", stability_markdown(stab, len(seeds)).encode())
     print(stability_markdown(stab, len(seeds)))
