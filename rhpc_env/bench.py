@@ -63,7 +63,7 @@ from threadpoolctl import threadpool_limits
 
 from rhpc_env import sim
 from rhpc_env.config import Physics, ScenarioConfig, load_config
-from rhpc_env.grid.network import make_net
+from rhpc_env.grid.network import gfm_source_net, make_net, write_gfm_source_row
 from rhpc_env.grid.powerflow import PowerFlowResult, build_feeder, solve
 from rhpc_env.grid.reference import (
     random_operating_points,
@@ -384,29 +384,15 @@ def _runpp_dynamics(cfg: ScenarioConfig, model) -> Callable:
 
     from rhpc_env.grid import dynamics
 
-    net = make_net(cfg)
-    net.ext_grid.drop(net.ext_grid.index, inplace=True)
-    net.sgen.loc[model.gfm_dg, ["p_mw", "q_mvar"]] = 0.0
-    if not model.islanded:
-        pp.create_ext_grid(net, model.slack, vm_pu=cfg.network.slack_vm_pu, va_degree=0.0)
-    grids = []
-    for g, i in enumerate(model.gfm_dg):
-        inner = pp.create_bus(net, vn_kv=net.bus.vn_kv.iloc[0])
-        pp.create_impedance(net, inner, cfg.dgs[i].bus, rft_pu=0.0, xft_pu=model.x_c[g],
-                            sn_mva=net.sn_mva)
-        grids.append(pp.create_ext_grid(net, inner))
+    net, grids = gfm_source_net(cfg, model)
     stages = 4 if cfg.dynamics.scheme == "rk4" else 2
     solves = cfg.dynamics.substeps * stages + 1
-    load_bus = net.load.bus.values
     fast = dynamics.step
 
     def step(m, state, p_load, q_load, p_set, q_set):
         new, out = fast(m, state, p_load, q_load, p_set, q_set)
         for row in range(len(p_load)):
-            net.load["p_mw"] = p_load[row, load_bus]
-            net.load["q_mvar"] = q_load[row, load_bus]
-            net.sgen.loc[model.gfl_dg, "p_mw"] = out.p_dg_mw[row, model.gfl_dg]
-            net.sgen.loc[model.gfl_dg, "q_mvar"] = out.q_dg_mvar[row, model.gfl_dg]
+            write_gfm_source_row(net, model, p_load, q_load, out, row)
             net.ext_grid.loc[grids, "vm_pu"] = np.abs(out.e[row])
             net.ext_grid.loc[grids, "va_degree"] = np.degrees(np.angle(out.e[row]))
             for k in range(solves):

@@ -13,7 +13,7 @@ from scipy.integrate import solve_ivp
 from rhpc_env.config import ConfigError, load_config
 from rhpc_env.grid import dynamics as dyn
 from rhpc_env.grid.dispatch import dispatch
-from rhpc_env.grid.network import make_net
+from rhpc_env.grid.network import gfm_source_net, write_gfm_source_row
 from rhpc_env.grid.powerflow import build_feeder, solve
 from rhpc_env.grid.reference import random_operating_points
 
@@ -107,25 +107,6 @@ def test_too_coarse_substep_names_substeps(case):
 # The network at a sub-step against pandapower.
 
 
-def _ext_grid_net(cfg, model, at_gfm_buses=True):
-    """make_net's feeder with its slack removed, GFM sgens at 0, the PCC as an ext_grid
-    (grid-connected) and, ``at_gfm_buses``, one ext_grid per GFM bus (their indices returned)."""
-    net = make_net(cfg)
-    net.ext_grid.drop(net.ext_grid.index, inplace=True)
-    net.sgen.loc[model.gfm_dg, ["p_mw", "q_mvar"]] = 0.0
-    if not model.islanded:
-        pp.create_ext_grid(net, model.slack, vm_pu=cfg.network.slack_vm_pu, va_degree=0.0)
-    grids = [pp.create_ext_grid(net, cfg.dgs[i].bus) for i in model.gfm_dg] if at_gfm_buses else []
-    return net, grids
-
-
-def _write_row(net, model, pl, ql, out, row):
-    net.load["p_mw"] = pl[row, net.load.bus.values]
-    net.load["q_mvar"] = ql[row, net.load.bus.values]
-    net.sgen.loc[model.gfl_dg, "p_mw"] = out.p_dg_mw[row, model.gfl_dg]
-    net.sgen.loc[model.gfl_dg, "q_mvar"] = out.q_dg_mvar[row, model.gfl_dg]
-
-
 def test_network_agrees_with_pandapower_ext_grids(case):
     """Each GFM bus an ext_grid at our solved |V| and angle (grid-connected the PCC too): the
     rest of the feeder's voltages and every GFM's injection agree to 1e-6, on 100 states."""
@@ -133,11 +114,11 @@ def test_network_agrees_with_pandapower_ext_grids(case):
     pl, ql, ps, qs, state = _perturbed_states(cfg, model, 100, np.random.default_rng(11))
     out = dyn.solve_network(model, state, pl, ql, ps, qs)
     assert out.converged.all()
-    net, gfm_grids = _ext_grid_net(cfg, model)
+    net, gfm_grids = gfm_source_net(cfg, model, behind_x_c=False)
     buses = model.feeder.dg_bus[model.gfm_dg]
     dv = dp = dq = 0.0
     for row in range(len(pl)):
-        _write_row(net, model, pl, ql, out, row)
+        write_gfm_source_row(net, model, pl, ql, out, row)
         net.ext_grid.loc[gfm_grids, "vm_pu"] = out.vm_pu[row, buses]
         net.ext_grid.loc[gfm_grids, "va_degree"] = out.va_degree[row, buses]
         pp.runpp(net, tolerance_mva=1e-11, max_iteration=30)
@@ -159,16 +140,11 @@ def test_norton_sources_agree_with_pandapower_impedances(case):
     cfg, _, model = case[:3]
     pl, ql, ps, qs, state = _perturbed_states(cfg, model, 30, np.random.default_rng(12))
     out = dyn.solve_network(model, state, pl, ql, ps, qs)
-    net, grids = _ext_grid_net(cfg, model, at_gfm_buses=False)
-    for g, i in enumerate(model.gfm_dg):
-        inner = pp.create_bus(net, vn_kv=net.bus.vn_kv.iloc[0])
-        pp.create_impedance(net, inner, cfg.dgs[i].bus, rft_pu=0.0, xft_pu=model.x_c[g],
-                            sn_mva=net.sn_mva)
-        grids.append(pp.create_ext_grid(net, inner))
+    net, grids = gfm_source_net(cfg, model)
     n_bus = model.feeder.n_bus
     err = 0.0
     for row in range(len(pl)):
-        _write_row(net, model, pl, ql, out, row)
+        write_gfm_source_row(net, model, pl, ql, out, row)
         net.ext_grid.loc[grids, "vm_pu"] = np.abs(out.e[row])
         net.ext_grid.loc[grids, "va_degree"] = np.degrees(np.angle(out.e[row]))
         pp.runpp(net, tolerance_mva=1e-11, max_iteration=30)
