@@ -11,8 +11,11 @@ Limits of the action space (documented, not hidden):
 
 * the action is clipped to [-1, 1], so an injection beyond ``phi_max`` (the exponential attack
   with phi_max = 1, a long ramp) saturates at phi_max: build the env with a larger ``phi_max``
-  or ``rate_form=True`` to express it (in rate form an increment beyond phi_max per step is
-  spread over several steps);
+  or ``injection_form="rate"`` to express it (in rate form an increment beyond phi_max per step
+  is spread over several steps);
+* in ``injection_form="hold"`` the action moves the value the receiver holds, so the policy
+  steers it towards the last observed true value plus the wanted injection, at most phi_max a
+  step: it lags the sim's attack by a packet, and more where the true value moves faster;
 * ``replay`` records and replays the last *observed* true value of each slot (the packet that
   will be delivered in the coming step is not observable before it is sent), so it lags the
   sim's replay by one delivered packet;
@@ -50,7 +53,7 @@ class ScriptedAttackPolicy:
         self.name = attack if isinstance(attack, str) else self.cfg.kind
         opt = core.options
         self.phi_max = float(opt.phi_max)
-        self.rate_form = bool(opt.rate_form)
+        self.form = opt.injection_form
         self.dt, self.T, self.start_s, self.S = core.dt, core.T, core.start_s, core.S
         self.idx = core.obs_indices("attacker")
         self.k_start = math.ceil((self.start_s - _T_EPS) / self.dt - 1e-9)
@@ -112,9 +115,12 @@ class ScriptedAttackPolicy:
         o = np.asarray(obs, dtype=np.float64)
         phi = self.injection(o)
         b = phi.shape[0]
-        if self.rate_form:
+        if self.form == "rate":
             current = np.atleast_2d(o)[:, self.idx["phi"]] * self.phi_max
             a = (phi - current) / self.phi_max
+        elif self.form == "hold":
+            o2 = np.atleast_2d(o)
+            a = (o2[:, self.idx["sent"]] + phi - o2[:, self.idx["received"]]) / self.phi_max
         else:
             a = phi / self.phi_max
         a = np.clip(a, -1.0, 1.0).reshape(b, -1).astype(np.float32)

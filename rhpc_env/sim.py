@@ -497,15 +497,18 @@ def _deliver(k, x, act, sent, sent_act, delays, lost, pcc_lost, load_path, stamp
 
 
 @numba.njit(cache=True)
-def _receive(value, flags, fresh, sent_at, target, scripted, injection, held, held_act, stamp,
-             predicted, adj):  # pragma: no cover (compiled)
+def _receive(value, flags, fresh, sent_at, target, scripted, injection, hold, held, held_act,
+             stamp, predicted, adj):  # pragma: no cover (compiled)
     """Steps 2-3: false data phi (the scripted and the external injection on targeted links,
     on fresh packets only) is added to the delivered values; fresh packets replace the held ones;
     the value used is the received one where fresh, else the predictor's estimate (0 off adj);
-    the residual received - predicted where fresh, else 0. ``scripted`` / ``injection`` of size
-    0 stand for none."""
+    the residual received - predicted where fresh, else 0. ``scripted`` / ``injection`` / ``hold``
+    of size 0 stand for none; on targeted links where ``hold`` (B, N, N) is set, the external
+    injection is added to the value held (the last one received) instead of the delivered one,
+    so phi = held + injection - delivered."""
     b, n = fresh.shape[0], fresh.shape[1]
     has_scripted, has_injection = scripted.size > 0, injection.size > 0
+    has_hold = hold.size > 0
     phi = np.empty((b, n, n, 2))
     new_held = np.empty((b, n, n, 2))
     new_flags = np.empty((b, n, n, 2))
@@ -521,8 +524,10 @@ def _receive(value, flags, fresh, sent_at, target, scripted, injection, held, he
                     p = 0.0
                     if has_scripted:
                         p = p + scripted[bb, i, j, m]
-                    if has_injection:
-                        p = p + (injection[bb, i, j, m] if target[bb, i, j] else 0.0)
+                    if has_injection and target[bb, i, j]:
+                        p = p + injection[bb, i, j, m]
+                        if has_hold and hold[bb, i, j]:
+                            p = p + held[bb, i, j, m] - value[bb, i, j, m]
                     p = p if f else 0.0
                     received = value[bb, i, j, m] + p
                     estimate = predicted[bb, i, j, m]
@@ -558,20 +563,21 @@ def _outputs_kernel(s_next, p_base, q_base, p_lim, q_lim, p_prev, q_prev, alpha,
 @numba.njit(cache=True)
 def _channel(k, x, act, sent, sent_act, delays, lost, pcc_lost, load_path, stamp, adj,
              compromised, attacked, pcc_usable, n_steps, base_p, share_p, base_q, share_q,
-             injection, held, held_act, predicted):  # pragma: no cover (compiled)
+             injection, hold, held, held_act, predicted):  # pragma: no cover (compiled)
     """:func:`_deliver` and :func:`_receive` in one call, for the runs without a scripted
     attack (nothing needs the delivered values in between)."""
     sent, sent_act, value, flags, fresh, sent_at, target, a_pcc, p_load, q_load = _deliver(
         k, x, act, sent, sent_act, delays, lost, pcc_lost, load_path, stamp, adj, compromised,
         attacked, pcc_usable, n_steps, base_p, share_p, base_q, share_q)
     phi, held, held_act, stamp, used, residual = _receive(
-        value, flags, fresh, sent_at, target, _NONE4, injection, held, held_act, stamp,
+        value, flags, fresh, sent_at, target, _NONE4, injection, hold, held, held_act, stamp,
         predicted, adj)
     return (sent, sent_act, value, fresh, a_pcc, p_load, q_load, phi, held, held_act, stamp,
             used, residual)
 
 
 _NONE4 = np.zeros((0, 0, 0, 0))
+_NONE3 = np.zeros((0, 0, 0), dtype=np.bool_)
 
 
 def step(
@@ -579,11 +585,15 @@ def step(
     state: SimState,
     injection: np.ndarray | None = None,
     sigma: np.ndarray | None = None,
+    hold: np.ndarray | None = None,
 ) -> tuple[SimState, StepInfo]:
     """Advance every member one secondary step.
 
     ``injection`` (B, N, N, 2): extra false data phi (x units) from an external attacker, added on
-    compromised links of attacked members (on top of the scripted attack, if any). ``sigma``:
+    compromised links of attacked members (on top of the scripted attack, if any). ``hold``
+    (B, N, N) bool, with ``injection``: on the links where set, the injection is added to the
+    value the receiver holds (its last received one) instead of to the delivered packet, so that
+    an injection of 0 holds the received value (the attacker writes the packet). ``sigma``:
     attention sensitivities, (3,), (B, 3) or (B, N, 3) (default: the config's).
     """
     cfg, adj, feeder = params.cfg, params.graph.adj, params.feeder
@@ -594,6 +604,11 @@ def step(
         injection = np.ascontiguousarray(injection, dtype=float)
         if injection.shape != state.held.shape:
             injection = np.ascontiguousarray(np.broadcast_to(injection, state.held.shape))
+    if hold is None or injection.size == 0:
+        hold = _NONE3
+    else:
+        hold = np.ascontiguousarray(np.broadcast_to(np.asarray(hold, dtype=bool),
+                                                    state.held.shape[:3]))
     predicted = params.predictor.predict(state.predictor)  # read-only, kept as such in StepInfo
     estimate = np.ascontiguousarray(predicted, dtype=float)
     channel = (k, state.x, state.act, state.sent, state.sent_act, state.delays, state.lost,
@@ -608,7 +623,8 @@ def step(
     attack_state = state.attack
     if params.attack is None:
         (sent, sent_act, value, fresh, a_pcc, p_load, q_load, phi, held, held_act, stamp, used,
-         residual) = _channel(*channel, injection, state.held, state.held_act, estimate)
+         residual) = _channel(*channel, injection, hold, state.held, state.held_act,
+                              estimate)
     else:
         sent, sent_act, value, flags, fresh, sent_at, target, a_pcc, p_load, q_load = _deliver(
             *channel)
@@ -616,7 +632,7 @@ def step(
                                                       target)
         phi, held, held_act, stamp, used, residual = _receive(
             value, flags, fresh, sent_at, target, np.ascontiguousarray(scripted, dtype=float),
-            injection, state.held, state.held_act, state.stamp, estimate, adj)
+            injection, hold, state.held, state.held_act, state.stamp, estimate, adj)
     pred_state = params.predictor.update(state.predictor, used, fresh)
 
     # 4. attention, reference, protocol

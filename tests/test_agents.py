@@ -81,7 +81,7 @@ def test_replay_policy_and_batched_use():
 
 def test_scripted_policy_in_rate_form():
     env = rhpc_env.parallel_env(short_cfg(), agents=("attacker",), predictor=PRED,
-                                rate_form=True, phi_max=0.05)
+                                injection_form="rate", phi_max=0.05)
     policy = ScriptedAttackPolicy(env, "bias")  # bias a = 0.1 needs two increments of 0.05
     obs, _ = env.reset(seed=0)
     for _ in range(STEPS):

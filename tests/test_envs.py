@@ -262,7 +262,7 @@ def test_nan_inf_out_of_range_actions_are_sanitised():
 def test_no_nan_or_inf_over_10000_random_steps_with_1e12_injections():
     """Rate form with phi_max = 1e12: injections grow to ~1e14 within an episode."""
     env = rhpc_env.parallel_env(short_cfg("islanded", steps=50, start_s=0.05), predictor=PRED,
-                                phi_max=1e12, rate_form=True)
+                                phi_max=1e12, injection_form="rate")
     env.reset(seed=0)
     for i, agent in enumerate(env.possible_agents):
         env.action_space(agent).seed(100 + i)
@@ -345,7 +345,7 @@ def test_sent_is_the_true_value_under_1e12_injections():
 
 
 def test_rate_form_accumulates():
-    env = par_env(rate_form=True, phi_max=0.5)
+    env = par_env(injection_form="rate", phi_max=0.5)
     env.reset(seed=3)
     a = np.full(10, 0.1, dtype=np.float32)
     start = round(0.2 / 0.01)
@@ -354,6 +354,64 @@ def test_rate_form_accumulates():
     sl = env.core.obs_indices("attacker")
     # 10 active steps of +0.5 * 0.1 each: phi = 0.5, i.e. phi / phi_max = 1.0
     np.testing.assert_allclose(obs["attacker"][sl["phi"]], 1.0, rtol=1e-6)
+
+
+def test_hold_form_freezes_what_the_receiver_gets():
+    """injection_form="hold": a = 0 keeps every compromised link's received value at the last
+    true one before fdi.start_s (a freeze), a = 1 moves it by phi_max per delivered packet; the
+    twin and the uncompromised links see the true values; phi is received - sent."""
+    env = par_env(injection_form="hold", phi_max=0.01, knowledge="full")
+    env.reset(seed=5)
+    core = env.core
+    start = core.first_attack_step
+    zero = {"attacker": np.zeros(10, np.float32), "defender": np.zeros(3, np.float32)}
+    for _ in range(start):
+        env.step(zero)
+    recv, send, valid = core.slot_recv[0], core.slot_send[0], core.slot_valid[0]
+    held_at_start = core.state.held[0][recv, send].copy()
+    moved = False
+    for _ in range(30):
+        obs, *_ = env.step(zero)
+        info = core.last_info
+        received = core.state.held[0][recv, send]
+        np.testing.assert_allclose(received[valid], held_at_start[valid], atol=1e-15, rtol=0)
+        fresh = info.fresh[0][recv, send] & valid
+        true = info.delivered[0][recv, send]
+        moved |= bool(np.any(np.abs(true[fresh] - held_at_start[fresh]) > 1e-6))
+        twin = core.B  # the twin row receives the true packets
+        twin_fresh = info.fresh[twin][recv, send]
+        np.testing.assert_allclose(core.state.held[twin][recv, send][twin_fresh],
+                                   info.delivered[twin][recv, send][twin_fresh])
+        assert not np.any(info.phi[twin])
+    assert moved, "the true values never moved: the test would not see a freeze"
+    sl = core.obs_indices("attacker")
+    np.testing.assert_allclose(obs["attacker"][sl["phi"]][valid] * 0.01,
+                               (core._seen_recv - core._seen_true)[0][valid], atol=1e-6)
+    before = core.state.held[0][recv, send].copy()
+    push = {"attacker": np.ones(10, np.float32), "defender": np.zeros(3, np.float32)}
+    env.step(push)
+    fresh = core.last_info.fresh[0][recv, send] & valid
+    np.testing.assert_allclose(core.state.held[0][recv, send][fresh], before[fresh] + 0.01)
+
+
+def test_hold_form_does_nothing_before_the_attack_starts():
+    env = par_env(injection_form="hold", phi_max=0.5)
+    ref = par_env()
+    for e in (env, ref):
+        e.reset(seed=2)
+    push = np.ones(10, np.float32)
+    for _ in range(env.core.first_attack_step):
+        env.step({"attacker": push, "defender": np.zeros(3, np.float32)})
+        ref.step({"attacker": np.zeros(10, np.float32), "defender": np.zeros(3, np.float32)})
+        np.testing.assert_array_equal(env.core.state.x, ref.core.state.x)
+        assert not np.any(env.core.last_info.phi)
+
+
+def test_removed_rate_form_option_says_what_replaces_it():
+    with pytest.raises(TypeError, match="injection_form='rate'"):
+        par_env(rate_form=True)
+    with pytest.raises(ValueError, match="injection_form must be one of"):
+        par_env(injection_form="ramp")
 
 
 def test_fixed_and_drawn_links():

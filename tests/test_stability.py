@@ -272,9 +272,9 @@ def test_learned_attacker_is_recorded_and_checked(tmp_path):
     from rhpc_env.envs.vector import RHPCVecEnv
     from rhpc_env.evaluation import save_options
 
-    opts = EnvOptions(knowledge="full", rate_form=True, phi_max=0.02)
+    opts = EnvOptions(knowledge="full", injection_form="rate", phi_max=0.02)
     venv = RHPCVecEnv(1, "islanded", role="attacker", infos="minimal", knowledge="full",
-                      rate_form=True, phi_max=0.02)
+                      injection_form="rate", phi_max=0.02)
     path = tmp_path / "model.zip"
     PPO("MlpPolicy", venv, n_steps=8, batch_size=8, device="cpu").save(path)
     save_options(path, opts, role="attacker")

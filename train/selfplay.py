@@ -125,7 +125,7 @@ class Args:
     episode_steps: int = 1000
     predictor: str | None = None
     phi_max: float = 0.02
-    rate_form: bool = True
+    injection_form: str = "rate"
     knowledge: str = "full"
     lambda_alarm: float = 0.02
     energy_cost: float = 0.0
@@ -215,7 +215,7 @@ def first_attack_step(mode: str) -> int:
 def env_options(args: Args) -> dict[str, Any]:
     """The env's keyword options (checked by EnvOptions, its errors naming the flag)."""
     options = {"predictor": args.predictor, "episode_steps": args.episode_steps,
-               "phi_max": args.phi_max, "rate_form": args.rate_form,
+               "phi_max": args.phi_max, "injection_form": args.injection_form,
                "knowledge": args.knowledge, "lambda_alarm": args.lambda_alarm,
                "energy_cost": args.energy_cost, "sigma_per_node": args.sigma_per_node,
                "sigma_max": args.sigma_max}

@@ -20,8 +20,8 @@ seed: 0                        # RLlib's seed (each env runner's envs get their 
 episode_steps: 1000            # the scenario's 10 s; must exceed fdi.start_s / dt (200)
 # env options (rhpc_env.envs.core.EnvOptions); observations are mean-std filtered per agent
 predictor: null                # packet-loss predictor: null (the scenario's, lstm), hold or lstm
-phi_max: 0.02                  # attacker's injection scale; with rate_form its increment per step
-rate_form: true
+phi_max: 0.02                  # attacker's injection scale; in rate or hold form its increment per step
+injection_form: rate            # attacker action form: direct, rate (increments of phi) or hold
 knowledge: full                # attacker sees its links only, or the whole state
 lambda_alarm: 0.02             # attacker's penalty per alarm on its links
 energy_cost: 0.0

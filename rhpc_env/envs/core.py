@@ -83,6 +83,13 @@ def check_info_mode(mode: Any) -> str:
     return mode
 
 
+INJECTION_FORMS = {"direct": 0, "rate": 1, "hold": 2}
+"""The attacker's action forms (see the ParallelEnv docstring) and their kernel codes."""
+
+REMOVED_OPTIONS = {"rate_form": "pass injection_form='rate' (rate_form=True) or 'direct'"}
+"""Env options that no longer exist, with what to pass instead."""
+
+
 @dataclass(frozen=True)
 class EnvOptions:
     """Keyword options shared by every front end (see the ParallelEnv docstring, "Arguments")."""
@@ -93,7 +100,7 @@ class EnvOptions:
     per_node: int | None = None
     episode_steps: int | None = None
     phi_max: float = 1.0
-    rate_form: bool = False
+    injection_form: Literal["direct", "rate", "hold"] = "direct"
     knowledge: Literal["links", "full"] = "links"
     sigma_max: float = 10.0
     sigma_per_node: bool = False
@@ -110,6 +117,9 @@ class EnvOptions:
         TypeError listing the options (and the closest one, for a typo)."""
         names = [f.name for f in dataclasses.fields(cls)]
         for key in kwargs:
+            if key in REMOVED_OPTIONS:
+                raise TypeError(f"got an unexpected keyword argument {key!r}: the env option "
+                                f"{key!r} was removed; {REMOVED_OPTIONS[key]}")
             if key not in names:
                 close = difflib.get_close_matches(key, names, n=1)
                 hint = f" (did you mean {close[0]!r}?)" if close else ""
@@ -134,6 +144,9 @@ class EnvOptions:
             positive(name)
         for name in ("lambda_alarm", "energy_cost", "false_alarm_cost"):
             nonnegative(name)
+        if self.injection_form not in INJECTION_FORMS:
+            raise ValueError(f"injection_form must be one of {list(INJECTION_FORMS)}, got "
+                             f"{self.injection_form!r}")
         if self.knowledge not in ("links", "full"):
             raise ValueError(f"knowledge must be 'links' or 'full', got {self.knowledge!r}")
         if self.predictor not in (None, "hold", "lstm"):
@@ -453,6 +466,8 @@ class RHPCCore:
             np.tile(self.sigma_ref, n) if options.sigma_per_node else self.sigma_ref)
         self._dg_bus = np.broadcast_to(params.feeder.dg_bus, (b, n))
         self._inj = np.zeros((self.R, n, n, 2)) if self.attacker_learns else None
+        self._hold = np.zeros((self.R, n, n), dtype=bool) if self.attacker_learns else None
+        self._form = INJECTION_FORMS[options.injection_form]
 
         self.rngs: list[np.random.Generator | None] = [None] * b
         self.state: sim.SimState | None = None
@@ -683,8 +698,8 @@ class RHPCCore:
             injection = self._inj
             kernels.attacker_injection(
                 flat_action(attacker_action, b, self.att_dim, "attacker"), active,
-                self.slot_valid, self.slot_recv, self.slot_send, opt.rate_form,
-                float(opt.phi_max), PHI_CAP, self._phi, injection)
+                self.slot_valid, self.slot_recv, self.slot_send, self._form,
+                float(opt.phi_max), PHI_CAP, self._phi, injection, self._hold)
         sigma = None
         if self.defender_learns:
             sigma = kernels.defender_sigma(
@@ -693,7 +708,8 @@ class RHPCCore:
             if opt.sigma_per_node:
                 sigma = sigma.reshape(self.R, self.N, 3)
         with self._blas:
-            state, info = sim.step(self.params, self.state, injection=injection, sigma=sigma)
+            state, info = sim.step(self.params, self.state, injection=injection, sigma=sigma,
+                                   hold=self._hold if self._form == 2 else None)
         self.state = state
         self.last_info = info
         al = info.alarms
@@ -706,6 +722,9 @@ class RHPCCore:
         if self.attacker_learns:
             kernels.update_seen(src.fresh, src.delivered, src.used, self.slot_recv,
                                 self.slot_send, self._seen_true, self._seen_recv)
+            if self._form == 2:  # phi: the false data on the slot's last delivered packet
+                self._phi = np.where(self.slot_valid[:, :, None],
+                                     self._seen_recv - self._seen_true, 0.0)
         rewards = self._rewards(active)
         return rewards, ~state.alive[:b], state.k[:b] >= self.T
 

@@ -110,24 +110,27 @@ def _clean(v):  # pragma: no cover (compiled)
 
 
 @numba.njit(cache=True)
-def attacker_injection(action, active, valid, recv, send, rate_form, phi_max, phi_cap, phi,
-                       injection):  # pragma: no cover (compiled)
+def attacker_injection(action, active, valid, recv, send, form, phi_max, phi_cap, phi,
+                       injection, hold):  # pragma: no cover (compiled)
     """The learned attacker's injection of this step, in place.
 
     action (B * S * 2,) raw values (cleaned here: NaN -> 0, clipped to [-1, 1]); active (B,);
-    valid, recv, send (B, S) the slots; phi (B, S, 2) the current injection, updated: on an
-    active valid slot phi_max a (direct form) or clip(phi + phi_max a, +-phi_cap) (rate form),
-    elsewhere 0 (direct) or unchanged (rate). injection (R, N, N, 2) is zeroed and gets phi on
-    the valid slots' links (R >= B: the twins' rows stay 0).
+    valid, recv, send (B, S) the slots; form: 0 direct, 1 rate, 2 hold. phi (B, S, 2) the
+    current injection, updated on an active valid slot: phi_max a (direct, hold) or
+    clip(phi + phi_max a, +-phi_cap) (rate); elsewhere 0 (direct, hold) or unchanged (rate).
+    injection (R, N, N, 2) is zeroed and gets phi on the valid slots' links (R >= B: the twins'
+    rows stay 0); hold (R, N, N) is zeroed and, in hold form, set on the active valid slots'
+    links (the injection then moves the receiver's held value, see :func:`rhpc_env.sim.step`).
     """
     b, s = phi.shape[0], phi.shape[1]
     injection[:] = 0.0
+    hold[:] = False
     for bb in range(b):
         for k in range(s):
             on = active[bb] and valid[bb, k]
             for m in range(2):
                 a = _clean(action[(bb * s + k) * 2 + m])
-                if rate_form:
+                if form == 1:
                     if on:
                         phi[bb, k, m] = min(max(phi[bb, k, m] + phi_max * a, -phi_cap), phi_cap)
                 else:
@@ -135,6 +138,8 @@ def attacker_injection(action, active, valid, recv, send, rate_form, phi_max, ph
             if valid[bb, k]:
                 for m in range(2):
                     injection[bb, recv[bb, k], send[bb, k], m] = phi[bb, k, m]
+                if form == 2 and on:
+                    hold[bb, recv[bb, k], send[bb, k]] = True
 
 
 @numba.njit(cache=True)

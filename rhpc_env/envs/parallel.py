@@ -51,11 +51,14 @@ class RHPCParallelEnv(ParallelEnv):
     **attacker**, shape (2 S,): a[2 s + m] is the injection on slot s, dimension m (0 = P,
     1 = Q), in x units (a fraction of the sender's base power):
 
-    | form (``rate_form``) | injection phi_s,m(k) on the packet delivered at step k   |
-    |----------------------|-----------------------------------------------------------|
-    | False (default)      | phi_max a_s,m(k)                                          |
-    | True                 | phi_s,m(k-1) + phi_max a_s,m(k) (clipped at +-1e15), so   |
-    |                      | unbounded (ramp, exponential) growth is expressible       |
+    | ``injection_form`` | what the receiver gets on slot s at a delivered packet k           |
+    |--------------------|---------------------------------------------------------------------|
+    | "direct" (default) | x_j(k - tau) + phi_s,m(k), phi_s,m(k) = phi_max a_s,m(k)            |
+    | "rate"             | x_j(k - tau) + phi_s,m(k), phi_s,m(k) = phi_s,m(k-1) + phi_max      |
+    |                    | a_s,m(k) (clipped at +-1e15): unbounded (ramp, exponential) growth  |
+    | "hold"             | its last received value + phi_max a_s,m(k): the attacker writes the |
+    |                    | packet, a = 0 holds (freezes) what the receiver sees, and the false |
+    |                    | data phi is that value minus x_j(k - tau)                           |
 
     Slot s = p + per_node i is the p-th compromised incoming link of receiver DG i (senders in
     index order) when the links are drawn at reset (``fdi.links`` null: ``fdi.per_node`` per
@@ -63,8 +66,9 @@ class RHPCParallelEnv(ParallelEnv):
     slot that is not a compromised link (receiver with fewer neighbours than per_node, a fixed
     link that is not in the graph, a duplicate) is flagged ``valid`` = 0 and its action is
     unused. Injections act only from ``fdi.start_s`` (2 s) on: before, the action is ignored
-    (phi = 0; in rate form phi stays 0 and starts accumulating at fdi.start_s). The injection
-    reaches the receiver only with a delivered packet (a lost packet carries nothing).
+    (phi = 0; in rate form phi stays 0 and starts accumulating at fdi.start_s; in hold form the
+    first held value is the last true one received). The injection reaches the receiver only
+    with a delivered packet (a lost packet carries nothing).
 
     **defender**, shape (3,) or (3 N,) with ``sigma_per_node`` (a[3 i + s] is DG i's sigma_s):
     sigma_s = sigma_ref,s (1 + a_s) for a_s <= 0 and sigma_ref,s + a_s (sigma_max - sigma_ref,s)
@@ -91,7 +95,8 @@ class RHPCParallelEnv(ParallelEnv):
     | 14 s + 0, 1      | sent            | +-1e6    | true value x_j(k - tau) of the last packet  |
     |                  |                 |          | delivered on slot s (P, Q), before phi      |
     | 14 s + 2, 3      | received        | +-1e6    | what the receiver got on slot s (sent + phi) |
-    | 14 s + 4, 5      | phi             | +-1e6    | current injection phi / phi_max (P, Q)      |
+    | 14 s + 4, 5      | phi             | +-1e6    | current injection phi / phi_max (P, Q); in  |
+    |                  |                 |          | hold form received - sent, over phi_max     |
     | 14 s + 6         | fresh           | {0, 1}   | a packet was delivered on slot s this step  |
     | 14 s + 7         | chi2            | [0, 1e6] | chi-square statistic sum_m (r_m / std_m)^2  |
     | 14 s + 8         | cusum           | [0, 1e6] | CUSUM statistic g of the link               |
@@ -138,7 +143,8 @@ class RHPCParallelEnv(ParallelEnv):
       twin (same seed, same random draws, same defender actions, no injection; it runs as an
       extra row of the same sim batch), so damage is the attack's own effect; own_alarms = the
       number of compromised links with any alarm this step while injections act (t >=
-      fdi.start_s); energy = mean over valid slots of sum_m (phi_s,m / phi_max)^2.
+      fdi.start_s); energy = mean over valid slots of sum_m (phi_s,m / phi_max)^2 (in hold
+      form phi is the false data on the slot's last delivered packet, received - sent).
     * defender = -(band + tracking + freq) - false_alarm_cost * false_alarms, where band =
       the mean over P and Q of (max - min of x over the active DGs, i.e. activation = 1; 0 when
       none is, as :func:`rhpc_env.metrics.spread` for one step), tracking = mean over the
@@ -209,7 +215,8 @@ class RHPCParallelEnv(ParallelEnv):
     | per_node          | None     | drawn links per receiver (None: fdi.per_node)              |
     | episode_steps     | None     | episode length T (None: the config's, 1000)                |
     | phi_max           | 1.0      | injection scale (x units)                                  |
-    | rate_form         | False    | attacker actions are increments of phi                     |
+    | injection_form    | "direct" | attacker action form: "direct", "rate" (increments of phi) |
+    |                   |          | or "hold" (increments of the value received); see Action   |
     | knowledge         | "links"  | attacker sees its links only, or "full" (adds x, act, ref) |
     | sigma_max         | 10.0     | upper end of the defender's sigma range                    |
     | sigma_per_node    | False    | one sigma triple per DG instead of a global one            |
@@ -233,8 +240,9 @@ class RHPCParallelEnv(ParallelEnv):
       the dynamic RMS model (was quasi-static), episodes 10 s (were 6 s), the secondary step
       size c = 0.05 (was 0.3) and the GFL lag 50 ms (``physics: quasi_static`` with c = 0.3
       and ``episode_steps: 600`` gives the old dynamics back). Added within v0 (observations,
-      rewards and dynamics unchanged): the ``info`` argument ("flat", "minimal") and
-      ``max_cycles``.
+      rewards and dynamics unchanged): the ``info`` argument ("flat", "minimal"),
+      ``max_cycles`` and the attacker's ``injection_form`` "hold";
+      the option ``rate_form=True`` became ``injection_form="rate"``.
     """
 
     metadata = {

@@ -46,7 +46,7 @@ TERMS = ("band", "tracking", "freq", "false_alarms", "damage", "own_alarms", "en
 
 CASES: dict[str, dict] = {
     "parallel-default": dict(kind="parallel", steps=650),
-    "parallel-rate-full-pernode": dict(kind="parallel", steps=300, rate_form=True,
+    "parallel-rate-full-pernode": dict(kind="parallel", steps=300, injection_form="rate",
                                        knowledge="full", sigma_per_node=True, phi_max=0.05),
     "parallel-grid": dict(kind="parallel", steps=250, config="grid_connected"),
     # two links into DG2: the scenario's f is raised to 2 (f only bounds the links per receiver)
@@ -54,7 +54,7 @@ CASES: dict[str, dict] = {
                            compromised_links=[("DG1", "DG2"), ("DG3", "DG2"), ("DG2", "DG4")]),
     "attacker-b4-nextstep": dict(kind="attacker", n=4, steps=250, max_episode_steps=100),
     "attacker-b16-samestep": dict(kind="attacker", n=16, steps=120, max_episode_steps=50,
-                                  autoreset_mode="SameStep", rate_form=True, phi_max=0.05),
+                                  autoreset_mode="SameStep", injection_form="rate", phi_max=0.05),
     "defender-b30": dict(kind="defender", n=30, steps=120, max_episode_steps=60),
 }
 
