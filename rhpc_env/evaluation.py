@@ -149,7 +149,7 @@ def check_model_fits(policy: Any, core: RHPCCore, role: str, model_path: str | P
 def model_options(options: EnvOptions, *model_paths: str | None) -> EnvOptions:
     """``options`` updated with the recorded env options of the given models (attacker's
     options for its role, the defender's for its): a model acts in the spaces it learned."""
-    keys = {"attacker": ("phi_max", "rate_form", "knowledge", "lambda_alarm", "energy_cost"),
+    keys = {"attacker": ("phi_max", "injection_form", "knowledge", "lambda_alarm", "energy_cost"),
             "defender": ("sigma_max", "sigma_per_node", "false_alarm_cost")}
     changes: dict[str, Any] = {}
     for role, path in zip(("attacker", "defender"), model_paths, strict=True):
@@ -225,7 +225,9 @@ def evaluate(
 
 
 def summarise(result: dict[str, np.ndarray]) -> dict[str, float]:
-    """Mean, standard deviation and median over seeds of every metric (NaN ignored)."""
+    """Mean, standard deviation, median and the bootstrap 95 % interval of the mean
+    (:func:`bootstrap_ci`, seed 0: the same numbers on every call) over seeds of every metric
+    (NaN ignored): ``{key}_mean``, ``_std``, ``_median``, ``_ci_lo``, ``_ci_hi``."""
     out: dict[str, float] = {}
     for key, values in result.items():
         v = np.asarray(values, dtype=float)
@@ -234,4 +236,60 @@ def summarise(result: dict[str, np.ndarray]) -> dict[str, float]:
         out[f"{key}_mean"] = float(finite.mean()) if some else float("nan")
         out[f"{key}_std"] = float(finite.std()) if some else float("nan")
         out[f"{key}_median"] = float(np.median(finite)) if some else float("nan")
+        out[f"{key}_ci_lo"], out[f"{key}_ci_hi"] = bootstrap_ci(finite)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Statistics over seeds
+
+_BOOTSTRAP_CHUNK = 4_000_000
+"""Most resampled values drawn at once (32 MB of indices): long inputs go in chunks."""
+
+
+def _finite(values: Any) -> np.ndarray:
+    v = np.asarray(values, dtype=float).ravel()
+    return v[np.isfinite(v)]
+
+
+def bootstrap_ci(values: Any, confidence: float = 0.95, n_resamples: int = 10_000,
+                 seed: int = 0) -> tuple[float, float]:
+    """The percentile bootstrap ``confidence`` interval of the mean of ``values`` (NaN and inf
+    ignored): ``n_resamples`` resamples with replacement, drawn from
+    ``np.random.default_rng(seed)`` (never numpy's global state), so that a seed always gives
+    the same interval. ``(nan, nan)`` when no value is finite; ``(x, x)`` when every finite
+    value is ``x`` (one value included)."""
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence!r}")
+    if int(n_resamples) < 1:
+        raise ValueError(f"n_resamples must be >= 1, got {n_resamples!r}")
+    v = _finite(values)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    if v.min() == v.max():
+        return float(v[0]), float(v[0])
+    rng = np.random.default_rng(seed)
+    n, total = v.size, int(n_resamples)
+    rows = max(1, _BOOTSTRAP_CHUNK // n)
+    means = np.concatenate([v[rng.integers(0, n, size=(min(rows, total - start), n))].mean(axis=1)
+                            for start in range(0, total, rows)])
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(means, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+def paired_difference_ci(a: Any, b: Any, confidence: float = 0.95, n_resamples: int = 10_000,
+                         seed: int = 0) -> tuple[float, float]:
+    """The bootstrap interval (:func:`bootstrap_ci`) of ``mean(a - b)`` over seeds paired by
+    index: ``a[i]`` and ``b[i]`` are two defenders' (or attackers') metric on the same seed i;
+    a pair with a NaN on either side is left out. An interval above 0 says that A scores higher
+    than B on the same seeds, one below 0 lower; one across 0 does not tell them apart at this
+    ``confidence``. Resampling pairs keeps what a seed shares (its load, noise, attack), so the
+    interval is narrower than two independent ones whenever the seed explains much of the
+    spread."""
+    x = np.asarray(a, dtype=float).ravel()
+    y = np.asarray(b, dtype=float).ravel()
+    if x.shape != y.shape:
+        raise ValueError(f"paired values need the same number of seeds, got {x.size} and "
+                         f"{y.size}")
+    return bootstrap_ci(x - y, confidence, n_resamples, seed)

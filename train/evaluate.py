@@ -3,14 +3,19 @@
     python train/evaluate.py                                   # configs/train/evaluate.yaml
     python train/evaluate.py --attacker-models '{"ppo": "runs/adversary"}'
     python train/evaluate.py --defender-models '{"tuned": "runs/defender/NAME/defender.zip"}'
+    python train/evaluate.py --exploit runs/exploit/exploit.json   # + an exploitability column
 
 Defenders: RHPC with the paper's sigma, RHPC RL-tuned (when a model is given), RHPC without
 attention, traditional, W-MSR, median. Attackers: none, each scripted attack of configs/attacks
 (through the attacker's action space), each learned model given. For each cell, over ``--seeds``
 held-out seeds on the batched env (``rhpc_env.evaluation.evaluate``): the defender's episodic
-reward (mean and standard deviation), the damage against the attack-free twin and the alarm
-rate. Writes ``matrix.md``, ``matrix.csv`` and ``matrix.png`` (a heatmap of the defender's mean
-episodic reward) under ``--out``, atomically.
+reward, the damage against the attack-free twin and the alarm rate, each as its mean with the
+bootstrap 95 % interval of the mean (``rhpc_env.evaluation.bootstrap_ci``) and its median.
+``--exploit`` (an ``exploit.json`` of ``train/exploit.py``) adds an exploitability column to its
+mode's table: the damage of a best-response attacker trained against each defender it covers
+(matched by label: ``rhpc``, ``wmsr``, ..., ``rhpc-tuned:<label>``). Writes ``matrix.md``,
+``matrix.csv`` and ``matrix.png`` (a heatmap of the defender's mean episodic reward) under
+``--out``, atomically.
 
 A model is an SB3 ``.zip``, a run folder of ``train/adversary.py`` or ``train/defender.py`` (its
 ``model.zip``, ``attacker.zip`` or ``defender.zip``) or the root of run folders (the run its
@@ -23,6 +28,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -61,8 +67,15 @@ from rhpc_env.training import (  # noqa: E402
     parse_args,
 )
 
-COLUMNS = ["mode", "defender", "attacker", "defender_return_mean", "defender_return_std",
-           "damage_mean", "damage_std", "alarm_rate_mean", "alarm_rate_std", "collapsed_mean"]
+METRICS = ("defender_return", "damage", "alarm_rate")
+"""The metrics of a cell (each with its mean, std, median and bootstrap 95 % interval)."""
+
+COLUMNS = ["mode", "defender", "attacker",
+           *(f"{m}_{stat}" for m in METRICS
+             for stat in ("mean", "std", "median", "ci_lo", "ci_hi")),
+           "collapsed_mean"]
+EXPLOIT_COLUMNS = ["exploitability", "exploitability_ci_lo", "exploitability_ci_hi"]
+"""Added to matrix.csv with ``--exploit`` (empty for the cells of other modes or defenders)."""
 
 
 @dataclass(frozen=True)
@@ -75,12 +88,13 @@ class Args:
                                   "covert")
     defender_models: dict[str, str] = field(default_factory=dict)
     attacker_models: dict[str, str] = field(default_factory=dict)
-    seeds: int = 8
+    seeds: int = 64
     seed_start: int = 200_000
     episode_steps: int = 1000
     out: str = "results/evaluate"
     phi_max: float = 1.0
-    rate_form: bool = False
+    injection_form: str = "direct"
+    exploit: str | None = None
 
 
 RULES = {"seeds": Range(1), "seed_start": SEED}
@@ -97,10 +111,52 @@ def validate(args: Args) -> None:
     check_choices("modes", args.modes, ("islanded", "grid_connected"))
     check_choices("defenders", args.defenders, DEFENDERS)
     check_choices("attackers", args.attackers, ("none", *list_attacks()))
-    make_env_options(phi_max=args.phi_max, rate_form=args.rate_form,
+    make_env_options(phi_max=args.phi_max, injection_form=args.injection_form,
                      episode_steps=args.episode_steps)
     if not args.out or Path(args.out).is_file():
         raise ConfigError(f"--out must be a folder, got {args.out!r}")
+    if args.exploit is not None:
+        load_exploit(args)
+
+
+def load_exploit(args: Args) -> dict[str, dict[str, float]]:
+    """defender label -> its exploitability in ``--exploit``'s ``exploit.json`` ({} without
+    it): ``mean``, ``ci_lo``, ``ci_hi`` (best-response damage), ``complete`` and ``mode``; a
+    :class:`ConfigError` for a file that is missing, unreadable or of a mode not in --modes."""
+    if args.exploit is None:
+        return {}
+    path = Path(args.exploit)
+    if path.is_dir():
+        path = path / "exploit.json"
+    try:
+        rep = json.loads(path.read_text())
+        mode = rep["mode"]
+        table = {}
+        for e in rep["defenders"]:
+            pooled = e["pooled"]
+            table[str(e["defender"])] = {
+                "mean": _number(e["exploitability"]), "ci_lo": _number(pooled["damage_ci_lo"]),
+                "ci_hi": _number(pooled["damage_ci_hi"]), "complete": bool(e["complete"]),
+                "mode": mode}
+    except FileNotFoundError:
+        raise ConfigError(f"--exploit: no such file {path} (an exploit.json of "
+                          f"train/exploit.py or its folder)") from None
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"--exploit: {path} is not an exploit.json of train/exploit.py "
+                          f"({type(err).__name__}: {err})") from None
+    if mode not in args.modes:
+        raise ConfigError(f"--exploit: {path} covers the {mode} mode, which --modes "
+                          f"{list(args.modes)} leaves out")
+    return table
+
+
+def _number(value: object) -> float:
+    """A JSON number (null: NaN)."""
+    if value is None:
+        return float("nan")
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"expected a number, got {value!r}")
+    return float(value)
 
 
 def resolve_models(args: Args) -> Args:
@@ -161,7 +217,7 @@ def label(m: Matchup, args: Args) -> tuple[str, str]:
 
 def run_matrix(args: Args) -> list[dict]:
     seeds = list(range(args.seed_start, args.seed_start + args.seeds))
-    opts = make_env_options(phi_max=args.phi_max, rate_form=args.rate_form)
+    opts = make_env_options(phi_max=args.phi_max, injection_form=args.injection_form)
     rows = []
     for m in cells(args):
         start = time.perf_counter()
@@ -174,31 +230,81 @@ def run_matrix(args: Args) -> list[dict]:
     return rows
 
 
-def to_csv(rows: list[dict]) -> str:
+def with_exploitability(rows: list[dict], exploit: dict[str, dict]) -> list[dict]:
+    """``rows`` with the :data:`EXPLOIT_COLUMNS` of their (mode, defender), where ``exploit``
+    covers it (None elsewhere)."""
+    out = []
+    for r in rows:
+        e = exploit.get(r["defender"])
+        covered = e is not None and e["mode"] == r["mode"]
+        keys = ("mean", "ci_lo", "ci_hi")
+        out.append({**r, **{c: e[k] if covered else None
+                            for c, k in zip(EXPLOIT_COLUMNS, keys, strict=True)}})
+    return out
+
+
+def to_csv(rows: list[dict], exploit: bool = False) -> str:
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=COLUMNS, extrasaction="ignore")
+    fields = COLUMNS + EXPLOIT_COLUMNS if exploit else COLUMNS
+    writer = csv.DictWriter(buf, fieldnames=fields, extrasaction="ignore")
     writer.writeheader()
     writer.writerows(rows)
     return buf.getvalue()
 
 
-def to_markdown(rows: list[dict], args: Args) -> str:
+DIGITS = {"defender_return": 1, "damage": 4, "alarm_rate": 3}
+
+
+def interval(mean: float, lo: float, hi: float, digits: int) -> str:
+    """``mean [lo, hi]``, e.g. ``-93.6 [-94.0, -93.2]``."""
+    return f"{mean:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def cell_text(r: dict) -> str:
+    """A matrix cell: each metric's mean [bootstrap 95 % interval] and median."""
+    parts = []
+    for m, name in zip(METRICS, ("", "dmg ", "al "), strict=True):
+        d = DIGITS[m]
+        parts.append(f"{name}{interval(r[f'{m}_mean'], r[f'{m}_ci_lo'], r[f'{m}_ci_hi'], d)} "
+                     f"(med {r[f'{m}_median']:.{d}f})")
+    return "<br>".join(parts)
+
+
+def exploit_text(e: dict | None) -> str:
+    if e is None:
+        return "n/a"
+    text = interval(e["mean"], e["ci_lo"], e["ci_hi"], DIGITS["damage"])
+    return text if e["complete"] else f"{text} (partial)"
+
+
+def to_markdown(rows: list[dict], args: Args, exploit: dict[str, dict] | None = None) -> str:
+    exploit = exploit or {}
     lines = [f"# Robustness matrix ({args.seeds} held-out seeds per cell, "
              f"{args.episode_steps} steps per episode)", "",
-             "Defender episodic reward, mean +- std (higher is better); damage (mean |x - x_twin| "
-             "per step); alarm rate (alarms per compromised link-step while injections act).", ""]
+             "Each cell: the defender's episodic reward (higher is better), then dmg, the damage "
+             "(mean |x - x_twin| per step), and al, the alarm rate (alarms per compromised "
+             "link-step while injections act); each as its mean over seeds [bootstrap 95 % "
+             "interval of the mean] (med: the median over seeds).", ""]
+    if exploit:
+        lines += [f"exploitability: the damage of a best-response attacker trained against the "
+                  f"defender (train/exploit.py, {args.exploit}): the mean over its training "
+                  "seeds [bootstrap 95 % interval over (seed, episode) pairs]; n/a: not "
+                  "covered.", ""]
     for mode in args.modes:
         sub = [r for r in rows if r["mode"] == mode]
         attackers = list(dict.fromkeys(r["attacker"] for r in sub))
         defenders = list(dict.fromkeys(r["defender"] for r in sub))
-        lines += [f"## {mode}", "", "| defender | " + " | ".join(attackers) + " |",
-                  "|---|" + "---|" * len(attackers)]
+        extra = any(e["mode"] == mode for e in exploit.values())
+        head = attackers + ["exploitability"] if extra else attackers
+        lines += [f"## {mode}", "", "| defender | " + " | ".join(head) + " |",
+                  "|---|" + "---|" * len(head)]
         for d in defenders:
             cell = {r["attacker"]: r for r in sub if r["defender"] == d}
-            lines.append(f"| {d} | " + " | ".join(
-                f"{cell[a]['defender_return_mean']:.1f} +- {cell[a]['defender_return_std']:.1f}"
-                f"<br>dmg {cell[a]['damage_mean']:.4f}, al {cell[a]['alarm_rate_mean']:.3f}"
-                for a in attackers) + " |")
+            texts = [cell_text(cell[a]) for a in attackers]
+            if extra:
+                e = exploit.get(d)
+                texts.append(exploit_text(e if e is not None and e["mode"] == mode else None))
+            lines.append(f"| {d} | " + " | ".join(texts) + " |")
         lines.append("")
     return "\n".join(lines)
 
@@ -233,11 +339,12 @@ def main(argv: list[str] | None = None) -> int:
         args = resolve_models(args)
     except ConfigError as err:
         fail(err)
+    exploit = load_exploit(args)
     start = time.perf_counter()
-    rows = run_matrix(args)
+    rows = with_exploitability(run_matrix(args), exploit)
     out = Path(args.out)
-    atomic_write_bytes(out / "matrix.csv", to_csv(rows).encode())
-    atomic_write_bytes(out / "matrix.md", to_markdown(rows, args).encode())
+    atomic_write_bytes(out / "matrix.csv", to_csv(rows, exploit=bool(exploit)).encode())
+    atomic_write_bytes(out / "matrix.md", to_markdown(rows, args, exploit).encode())
     atomic_write_bytes(out / "matrix.png", heatmap(rows, args))
     print(f"wrote {out}/matrix.md, matrix.csv, matrix.png in {time.perf_counter() - start:.0f} s")
     return 0
