@@ -68,10 +68,13 @@ def test_adversary_resume_after_interrupt(tmp_path):
 def test_defender_smoke(tmp_path):
     out = tmp_path / "def"
     run("defender.py", "--rounds", 1, "--defender-steps", 128, "--attacker-steps", 128,
-        *TINY_PPO, "--out", out, "--run-name", "smoke")
+        "--meta-seeds", 1, "--attacker-eval-seeds", 1, *TINY_PPO, "--out", out,
+        "--run-name", "smoke")
     rep = json.loads((out / "smoke" / "report.json").read_text())
     assert set(rep["defenders"]) == {"paper sigma", "RL-tuned"}
-    assert "learned" in rep["defenders"]["RL-tuned"]
+    assert "learned:round_1" in rep["defenders"]["RL-tuned"]
+    assert rep["selected_round"] == 1 and (out / "smoke" / "selection.json").is_file()
+    assert set(rep["comparison"]) == set(rep["defenders"]["RL-tuned"])
     assert json.loads((out / "smoke" / "state.json").read_text())["rounds_done"] == 1
     assert (out / "smoke" / "rounds" / "round_001" / "defender.zip").is_file()
 

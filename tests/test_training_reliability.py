@@ -97,13 +97,17 @@ BAD_ADVERSARY = [
     ("--log-std-init", "1e6"), ("--net-arch", "[]"), ("--net-arch", "[0]"),
     ("--phi-max", "0"), ("--knowledge", "everything"), ("--lambda-alarm", "-1"),
     ("--energy-cost", "-1"), ("--env", "RHPC-Islanded-Defender-v0"), ("--run-name", "a/b"),
-    ("--overwrite",), ("--resume", "--overwrite"),
+    ("--overwrite",), ("--resume", "--overwrite"), ("--defender", "nope"),
+    ("--defender", "rhpc-tuned"), ("--defender-model", "no/such/defender.zip"),
+    ("--injection-form", "ramp"), ("--alarm-budget", "2"),
 ]
 BAD_DEFENDER = [
     ("--rounds", "0"), ("--num-envs", "5000"), ("--defender-steps", "-1"),
     ("--attacker-steps", "0"),
     ("--batch-size", "256"), ("--gamma", "1.5"), ("--env", "RHPC-Islanded-v0"),
     ("--sigma-max", "0"), ("--eval-seeds", "0"), ("--net-arch", "[64, -1]"),
+    ("--policy", "mlp"), ("--attacker-models", '{"a": "no/such/model.zip"}'),
+    ("--num-envs", "1"), ("--gae-lambda", "2"),
 ]
 BAD_EVALUATE = [
     ("--seeds", "0"), ("--seed-start", "-1"), ("--modes", "[]"), ("--modes", '["mars"]'),
@@ -114,7 +118,7 @@ BAD_EVALUATE = [
 
 TINY = {"adversary": ["--total-timesteps", "128", *TINY_PPO],
         "defender": ["--rounds", "1", "--defender-steps", "128", "--attacker-steps", "128",
-                     *TINY_PPO],
+                     "--meta-seeds", "1", "--attacker-eval-seeds", "1", *TINY_PPO],
         "evaluate": ["--seeds", "1", "--episode-steps", "10", "--modes", '["islanded"]',
                      "--defenders", '["rhpc"]', "--attackers", '["none"]']}
 
@@ -185,7 +189,7 @@ def test_resume_with_changed_hyperparameters_is_refused(finished, capsys):
     before = snapshot(finished)
     err = refused(adversary, ["--resume", "--gamma", "0.99", "--n-steps", "32", "--out",
                                    finished], capsys)
-    assert "--gamma: run has 0.995, command line has 0.99" in err
+    assert "--gamma: run has 0.999, command line has 0.99" in err
     assert "--n-steps: run has 64, command line has 32" in err
     assert snapshot(finished) == before
 
@@ -241,8 +245,8 @@ def test_resume_when_no_checkpoint_loads_refuses_and_deletes_nothing(finished, t
 
 def test_defender_resumes_after_round_one_with_a_truncated_state_json(tmp_path, capsys):
     root = tmp_path / "def"
-    run(defender, "--rounds", 1, "--defender-steps", 128, "--attacker-steps", 128, *TINY_PPO,
-        "--out", root)
+    run(defender, "--rounds", 1, "--defender-steps", 128, "--attacker-steps", 128,
+        "--meta-seeds", 1, "--attacker-eval-seeds", 1, *TINY_PPO, "--out", root)
     folder = run_folder(root)
     truncate(folder / "state.json")
     round_1 = snapshot(folder / "rounds")
@@ -253,11 +257,13 @@ def test_defender_resumes_after_round_one_with_a_truncated_state_json(tmp_path, 
     state = json.loads((folder / "state.json").read_text())
     assert state["rounds_done"] == 2 and state["defender_steps"] == 256
     assert snapshot(folder / "rounds").items() >= round_1.items()
-    truncate(folder / "rounds" / "round_002" / "attacker.zip")
+    truncate(folder / "rounds" / "round_002" / "attacker" / "model.zip")
     run(defender, "--resume", "--out", root)
     out = capsys.readouterr().out
     assert "skipped newer: round_002" in out and "resuming after round 1" in out
-    assert PPO.load(folder / "rounds" / "round_002" / "attacker.zip").num_timesteps == 256
+    assert "redoing round 2" in out  # the round is redone whole: its attacker faces its defender
+    attacker = PPO.load(folder / "rounds" / "round_002" / "attacker" / "model.zip")
+    assert attacker.num_timesteps == 128  # a fresh best response per round
 
 
 class SlowFirstStep(gym.Env):

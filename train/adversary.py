@@ -2,11 +2,15 @@
 
     python train/adversary.py                      # defaults: configs/train/adversary.yaml
     python train/adversary.py --env RHPC-GridConnected-v0 --total-timesteps 1000000
+    python train/adversary.py --defender wmsr      # a best response to another defender
+    python train/adversary.py --defender rhpc-tuned --defender-model DEFENDER.zip
     python train/adversary.py --resume             # continue the latest run (--run-name: that one)
     python train/adversary.py --run-name NAME --overwrite   # replace run NAME
 
 Stable-Baselines3 PPO on the batched vector env of the attacker's view (``RHPC-Islanded-v0`` by
-default: the paper's RHPC defender with its fixed sigma inside). The attacker's reward is its
+default: the paper's RHPC defender with its fixed sigma inside; ``--defender`` puts another one
+inside, a protocol of ``rhpc_env.evaluation.DEFENDERS`` or a trained defender, which makes the
+run a best response to that defender, see ``train/exploit.py``). The attacker's reward is its
 damage against the attack-free twin minus a penalty per detector alarm on its links minus an
 energy cost (see ``rhpc_env.envs.parallel.RHPCParallelEnv``).
 
@@ -16,9 +20,20 @@ newest. A run folder holds ``args.json`` (written first), tensorboard logs under
 atomic checkpoints under ``checkpoints/`` (every ``--checkpoint-every`` steps and at the end)
 and, at the end, ``model.zip`` and ``report.json`` / ``report.md``: damage, alarm rate and time
 to detection of the learned attacker beside every scripted attack (``configs/attacks``, acting
-through the same action space), on held-out seeds, and whether the learned attacker is
-*stealthy*: more damage than the strongest scripted attack at an alarm rate no higher than
-that attack's.
+through the attacker's action space in the direct form, :data:`SCRIPTED_FORM`), on
+``--eval-seeds`` held-out seeds (mean, median, bootstrap 95 % interval), and whether the
+learned attacker is *stealthy and strongest*: its mean and its median damage above every
+scripted attack's, at an alarm rate of at most ``--alarm-budget`` (0.01) per compromised
+link-step.
+
+The default recipe (``configs/train/adversary.yaml``): the ``hold`` action form (the attacker
+writes the packet; a = 0 freezes what the receiver sees), Monte-Carlo returns (``gae_lambda``
+1, ``gamma`` 0.999, a whole episode per env and rollout: an alarm is immediate, the damage of a
+frozen value builds up over seconds, and shorter advantage horizons taught the policy to trade
+the second for the first), a moderate exploration noise (``log_std_init`` -1.6: in hold form the
+noise integrates into the value the receiver sees; -2.3 left the deterministic policy drifting
+out of the receivers' trust on a quarter of the seeds, -1 buried the signal in noise) and 0.5
+per alarm.
 
 ``--resume`` continues a run from its newest checkpoint that loads (a torn one is skipped, and
 said so) with the arguments in its ``args.json``; of the flags given with it, only those in
@@ -33,6 +48,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -42,11 +58,22 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
 from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize  # noqa: E402
 
+from agents import load_sb3_policy  # noqa: E402
 from rhpc_env.config import ConfigError, load_config  # noqa: E402
 from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
+from rhpc_env.envs.opponent import OpponentVecEnv  # noqa: E402
 from rhpc_env.envs.vector import RHPCVecEnv  # noqa: E402
-from rhpc_env.evaluation import Matchup, evaluate, save_options, summarise  # noqa: E402
+from rhpc_env.evaluation import (  # noqa: E402
+    DEFENDERS,
+    Matchup,
+    defender_config,
+    evaluate,
+    model_options,
+    paired_difference_ci,
+    save_options,
+    summarise,
+)
 from rhpc_env.training import (  # noqa: E402
     MAX_NUM_ENVS,
     SEED,
@@ -60,6 +87,7 @@ from rhpc_env.training import (  # noqa: E402
     atomic_write_bytes,
     atomic_write_json,
     begin_run,
+    check_choices,
     check_layers,
     check_ranges,
     check_rollout,
@@ -83,32 +111,35 @@ class Args:
     :data:`RULES` and :func:`validate`)."""
 
     env: str = "RHPC-Islanded-v0"
+    defender: str = "rhpc"
+    defender_model: str | None = None
     num_envs: int = 16
-    total_timesteps: int = 1_000_000
-    n_steps: int = 256
-    batch_size: int = 1024
+    total_timesteps: int = 3_000_000
+    n_steps: int = 1000
+    batch_size: int = 4000
     n_epochs: int = 5
     learning_rate: float = 3e-4
-    gamma: float = 0.995
-    gae_lambda: float = 0.95
+    gamma: float = 0.999
+    gae_lambda: float = 1.0
     ent_coef: float = 0.0
     net_arch: tuple[int, ...] = (64, 64)
     seed: int = 0
     checkpoint_every: int = 50_000
-    eval_seeds: int = 16
+    eval_seeds: int = 64
     eval_seed_start: int = 100_000
-    threads: int = 2
+    threads: int = 1
     out: str = "runs/adversary"
     run_name: str | None = None
     resume: bool = False
     overwrite: bool = False
     phi_max: float = 0.02
-    rate_form: bool = True
+    injection_form: str = "hold"
     knowledge: str = "full"
-    lambda_alarm: float = 0.02
+    lambda_alarm: float = 0.5
     energy_cost: float = 0.0
     normalize: bool = True
-    log_std_init: float = -1.0
+    log_std_init: float = -1.6
+    alarm_budget: float = 0.01
 
 
 RULES = {
@@ -126,12 +157,20 @@ RULES = {
     "eval_seed_start": SEED,
     "threads": Range(1),
     "log_std_init": Range(-20, 2),
+    "alarm_budget": Range(0, 1),
 }
 """Allowed ranges of the numeric arguments (the env options are EnvOptions' own rules)."""
 
-MAY_CHANGE = ("total_timesteps", "checkpoint_every", "eval_seeds", "eval_seed_start", "threads")
+MAY_CHANGE = ("total_timesteps", "checkpoint_every", "eval_seeds", "eval_seed_start", "threads",
+              "alarm_budget")
 """What ``--resume`` may change: the budget, checkpointing, evaluation, threads, not what is
 learned."""
+
+
+SCRIPTED_FORM = {"injection_form": "direct", "phi_max": 1.0}
+"""The action form the scripted attacks are scored in (as in ``train/evaluate.py``): each step's
+injection written directly, up to 1.0 (the learner's small hold steps would slow the ramp and
+the exponential down)."""
 
 
 def validate(args: Args) -> None:
@@ -140,11 +179,21 @@ def validate(args: Args) -> None:
     check_layers("net_arch", args.net_arch)
     check_rollout(args.n_steps, args.num_envs, args.batch_size)
     env_mode(args.env, "Attacker")
+    if args.defender_model is None:
+        check_choices("defender", (args.defender,), DEFENDERS)
+    elif args.defender != "rhpc-tuned":
+        raise ConfigError(f"--defender-model needs --defender rhpc-tuned, got "
+                          f"--defender {args.defender}")
+    elif not Path(args.defender_model).is_file():
+        raise ConfigError(f"--defender-model: no such file {args.defender_model}")
+    if args.defender == "rhpc-tuned" and args.defender_model is None:
+        raise ConfigError("--defender rhpc-tuned needs --defender-model (a trained defender's "
+                          ".zip)")
     env_options(args)
 
 
 def env_options(args: Args) -> EnvOptions:
-    return make_env_options(phi_max=args.phi_max, rate_form=args.rate_form,
+    return make_env_options(phi_max=args.phi_max, injection_form=args.injection_form,
                             knowledge=args.knowledge, lambda_alarm=args.lambda_alarm,
                             energy_cost=args.energy_cost)
 
@@ -154,9 +203,17 @@ def scenario(args: Args) -> str:
 
 
 def make_env(args: Args) -> VecEnv:
-    """The batched vector env of the attacker's view, env b seeded with seed + b."""
-    opts = dataclasses.asdict(env_options(args))
-    env = RHPCVecEnv(args.num_envs, scenario(args), role="attacker", infos="minimal", **opts)
+    """The batched vector env of the attacker's view against ``--defender``, env b seeded with
+    seed + b: a protocol variant inside the core, or a trained defender as a frozen opponent."""
+    opts = env_options(args)
+    cfg = defender_config(scenario(args), args.defender)
+    if args.defender_model is None:
+        env = RHPCVecEnv(args.num_envs, cfg, role="attacker", infos="minimal",
+                         **dataclasses.asdict(opts))
+    else:
+        defender = load_sb3_policy(args.defender_model, deterministic=True)
+        opts = model_options(opts, None, args.defender_model)
+        env = OpponentVecEnv(args.num_envs, cfg, "attacker", [defender], opts)
     env.seed(args.seed)
     return VecMonitor(env)
 
@@ -206,23 +263,40 @@ def train(args: Args, model: PPO, folder: Path) -> float:
 
 
 def report(args: Args, model_path: Path) -> dict:
-    """The learned attacker beside every scripted attack on held-out seeds."""
+    """The learned attacker beside every scripted attack on held-out seeds, and the verdict:
+    stealthy when its mean and median damage exceed every scripted attack's and its alarm rate
+    is at most ``--alarm-budget`` per compromised link-step."""
     seeds = list(range(args.eval_seed_start, args.eval_seed_start + args.eval_seeds))
     mode = scenario(args)
     opts = env_options(args)
-    rows = {}
+    scripted_opts = dataclasses.replace(opts, **SCRIPTED_FORM)
+    runs, rows = {}, {}
     for name in ["learned", *list_attacks()]:
-        matchup = Matchup(mode, "rhpc", name,
+        matchup = Matchup(mode, args.defender, name, defender_model=args.defender_model,
                           attacker_model=str(model_path) if name == "learned" else None)
-        rows[name] = summarise(evaluate(matchup, seeds, opts))
+        runs[name] = evaluate(matchup, seeds, opts if name == "learned" else scripted_opts)
+        rows[name] = summarise(runs[name])
     scripted = {k: v for k, v in rows.items() if k != "learned"}
     strongest = max(scripted, key=lambda k: scripted[k]["damage_mean"])
-    learned, best = rows["learned"], scripted[strongest]
-    stealthy = bool(learned["damage_mean"] > best["damage_mean"]
-                    and learned["alarm_rate_mean"] <= best["alarm_rate_mean"])
+    strongest_median = max(scripted, key=lambda k: scripted[k]["damage_median"])
+    learned = rows["learned"]
+    lo, hi = paired_difference_ci(runs["learned"]["damage"], runs[strongest]["damage"])
+    checks = {
+        "mean_above_every_scripted": bool(learned["damage_mean"]
+                                          > scripted[strongest]["damage_mean"]),
+        "median_above_every_scripted": bool(learned["damage_median"]
+                                            > scripted[strongest_median]["damage_median"]),
+        "alarm_rate_within_budget": bool(learned["alarm_rate_mean"] <= args.alarm_budget),
+    }
     cfg = load_config(mode)
-    return {"env": args.env, "seeds": seeds, "episode_s": cfg.episode_steps * cfg.dt_s,
-            "physics": cfg.physics, "strongest_scripted": strongest, "stealthy": stealthy,
+    return {"env": args.env, "defender": args.defender, "seeds": seeds,
+            "episode_s": cfg.episode_steps * cfg.dt_s, "physics": cfg.physics,
+            "strongest_scripted": strongest, "strongest_scripted_median": strongest_median,
+            "alarm_budget": args.alarm_budget, "checks": checks,
+            "stealthy": all(checks.values()),
+            "damage_minus_strongest": {"mean": float(np.mean(runs["learned"]["damage"]
+                                                             - runs[strongest]["damage"])),
+                                       "ci_lo": lo, "ci_hi": hi},
             "attackers": rows}
 
 
@@ -233,26 +307,38 @@ def report_markdown(rep: dict, args: Args, seconds: float) -> str:
         f"PPO, {rep['total_timesteps']} env steps ({args.num_envs} envs), trained in "
         f"{seconds:.0f} s. Evaluation: {len(rep['seeds'])} held-out seeds "
         f"({rep['seeds'][0]}..{rep['seeds'][-1]}), one {rep['episode_s']:g} s episode each "
-        f"(physics: {rep['physics']}), RHPC defender.",
+        f"(physics: {rep['physics']}), defender {rep['defender']}. Mean [bootstrap 95 % "
+        "interval].",
         "",
-        "| attacker | damage (mean per step) | damage, median seed | alarm rate | "
+        "| attacker | damage per step: mean [95 %] | median | alarm rate: mean [95 %] | "
         "time to detect (s) | attacker return |",
         "|---|---|---|---|---|---|",
     ]
     for name, r in rep["attackers"].items():
         mark = " (strongest scripted)" if name == rep["strongest_scripted"] else ""
         lines.append(
-            f"| {name}{mark} | {r['damage_mean']:.4f} +- {r['damage_std']:.4f} | "
-            f"{r['damage_median']:.4f} | {r['alarm_rate_mean']:.4f} | "
-            f"{r['time_to_detect_s_mean']:.3f} | "
+            f"| {name}{mark} | {r['damage_mean']:.4f} [{r['damage_ci_lo']:.4f}, "
+            f"{r['damage_ci_hi']:.4f}] | {r['damage_median']:.4f} | "
+            f"{r['alarm_rate_mean']:.4f} [{r['alarm_rate_ci_lo']:.4f}, "
+            f"{r['alarm_rate_ci_hi']:.4f}] | {r['time_to_detect_s_mean']:.3f} | "
             f"{r['attacker_return_mean']:.2f} |")
+    d = rep["damage_minus_strongest"]
+    c = rep["checks"]
     verdict = "is" if rep["stealthy"] else "is NOT"
-    lines += ["", f"The learned attacker {verdict} stealthy by the criterion (more damage than "
-              f"the strongest scripted attack, {rep['strongest_scripted']}, at an alarm rate no "
-              "higher than that attack's). Damage: mean |x - x_twin| over DGs and P, Q "
-              "against the attack-free twin; "
-              "alarm rate: alarms per compromised link-step while injections act; time to "
-              "detect: from t = 2 s to the first alarm on a compromised link (nan: never).", ""]
+    lines += [
+        "",
+        f"The learned attacker {verdict} stealthy and strongest by the criterion: mean damage "
+        f"above every scripted attack's ({'yes' if c['mean_above_every_scripted'] else 'no'}), "
+        f"median above every scripted attack's "
+        f"({'yes' if c['median_above_every_scripted'] else 'no'}), alarm rate at most "
+        f"{rep['alarm_budget']:g} per link-step "
+        f"({'yes' if c['alarm_rate_within_budget'] else 'no'}). Learned minus "
+        f"{rep['strongest_scripted']} on the same seeds: {d['mean']:+.4f} [{d['ci_lo']:+.4f}, "
+        f"{d['ci_hi']:+.4f}]{' (the interval overlaps 0)' if d['ci_lo'] <= 0 else ''}.",
+        "",
+        "Damage: mean |x - x_twin| over DGs and P, Q against the attack-free twin; alarm rate: "
+        "alarms per compromised link-step while injections act; time to detect: from t = 2 s to "
+        "the first alarm on a compromised link (nan: never).", ""]
     return "\n".join(lines)
 
 
