@@ -27,9 +27,18 @@ Policy = Callable[[np.ndarray], np.ndarray]
 OTHER = {"attacker": "defender", "defender": "attacker"}
 
 
+def _probabilities(weights: Sequence[float], n: int) -> np.ndarray:
+    w = np.asarray(weights, dtype=float)
+    if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError(f"weights must be {n} finite values >= 0 with a positive sum, got "
+                         f"{list(weights)}")
+    return w / w.sum()
+
+
 class OpponentVecEnv(VecEnv):
     """B envs of ``role`` against ``opponents`` (a list of policies, or of factories
-    ``core -> policy`` for policies that need the core, such as the scripted attacks)."""
+    ``core -> policy`` for policies that need the core, such as the scripted attacks), drawn
+    uniformly or with probabilities proportional to ``weights``."""
 
     def __init__(
         self,
@@ -39,6 +48,7 @@ class OpponentVecEnv(VecEnv):
         opponents: Sequence[Policy | Callable[[RHPCCore], Policy]],
         options: EnvOptions | None = None,
         factories: bool = False,
+        weights: Sequence[float] | None = None,
     ) -> None:
         if role not in OTHER:
             raise ValueError(f"role must be 'attacker' or 'defender', got {role!r}")
@@ -49,6 +59,7 @@ class OpponentVecEnv(VecEnv):
         self.role = role
         self.other = OTHER[role]
         self.opponents = [make(self.core) for make in opponents] if factories else list(opponents)
+        self.weights = None if weights is None else _probabilities(weights, len(self.opponents))
         self._pick = np.zeros(num_envs, dtype=np.int64)
         self._rng = np.random.default_rng()
         self._seeds: list[int | None] = [None] * num_envs
@@ -66,7 +77,9 @@ class OpponentVecEnv(VecEnv):
 
     def _draw(self, mask: np.ndarray) -> None:
         """Draw the opponents of the envs in ``mask``; a whole-batch restart resets them."""
-        picks = self._rng.integers(0, len(self.opponents), size=int(mask.sum()))
+        n = int(mask.sum())
+        picks = (self._rng.integers(0, len(self.opponents), size=n) if self.weights is None
+                 else self._rng.choice(len(self.opponents), size=n, p=self.weights))
         self._pick[mask] = picks
         if mask.all():
             for policy in self.opponents:
@@ -129,3 +142,72 @@ class OpponentVecEnv(VecEnv):
 
     def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
+
+
+class ConcatVecEnv(VecEnv):
+    """Several SB3 ``VecEnv`` of the same spaces as one: env b of the whole is env b - offset of
+    the part it falls in. For a learner facing opponents that need different env options (the
+    scripted attacks in the evaluation's direct form, learned attackers in the form they were
+    trained in), each part an :class:`OpponentVecEnv` of its own; the parts' sizes fix how
+    often each group of opponents is met."""
+
+    def __init__(self, parts: Sequence[VecEnv]) -> None:
+        if not parts:
+            raise ValueError("need at least one VecEnv")
+        first = parts[0]
+        for p in parts[1:]:
+            if p.observation_space != first.observation_space or \
+                    p.action_space != first.action_space:
+                raise ValueError("every part must have the same observation and action spaces")
+        self.parts = list(parts)
+        self._bounds = np.cumsum([0] + [p.num_envs for p in parts])
+        super().__init__(int(self._bounds[-1]), first.observation_space, first.action_space)
+
+    def _slices(self) -> list[slice]:
+        return [slice(int(a), int(b)) for a, b in zip(self._bounds[:-1], self._bounds[1:],
+                                                       strict=True)]
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        """Part p gets seed + its offset, so env b of the whole is seeded with seed + b."""
+        if seed is None:
+            return [s for p in self.parts for s in p.seed(None)]
+        return [s for p, sl in zip(self.parts, self._slices(), strict=True)
+                for s in p.seed(seed + sl.start)]
+
+    def reset(self) -> np.ndarray:
+        return np.concatenate([p.reset() for p in self.parts])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        for p, sl in zip(self.parts, self._slices(), strict=True):
+            p.step_async(actions[sl])
+
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        out = [p.step_wait() for p in self.parts]
+        return (np.concatenate([o[0] for o in out]), np.concatenate([o[1] for o in out]),
+                np.concatenate([o[2] for o in out]), [i for o in out for i in o[3]])
+
+    def close(self) -> None:
+        for p in self.parts:
+            p.close()
+
+    def _each(self, indices: Any) -> list[tuple[VecEnv, int]]:
+        where = []
+        for b in self._get_indices(indices):
+            p = int(np.searchsorted(self._bounds, b, side="right") - 1)
+            where.append((self.parts[p], b - int(self._bounds[p])))
+        return where
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        return [part.get_attr(attr_name, [b])[0] for part, b in self._each(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        for part, b in self._each(indices):
+            part.set_attr(attr_name, value, [b])
+
+    def env_method(self, method_name: str, *args: Any, indices: Any = None,
+                   **kwargs: Any) -> list[Any]:
+        return [part.env_method(method_name, *args, indices=[b], **kwargs)[0]
+                for part, b in self._each(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        return [part.env_is_wrapped(wrapper_class, [b])[0] for part, b in self._each(indices)]
