@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import importlib.util
 import json
 import math
 import re
@@ -34,6 +35,7 @@ import typing
 from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
 from typing import Any, NoReturn, TypeVar
 
 from stable_baselines3.common.callbacks import BaseCallback
@@ -124,6 +126,23 @@ def _scalar(tp: Any) -> Any:
 def flag(name: str) -> str:
     """The command-line flag of an argument field: ``n_steps`` -> ``--n-steps``."""
     return "--" + name.replace("_", "-")
+
+
+def load_script(path: Path) -> ModuleType:
+    """The training script at ``path`` (``train/<name>.py``) as the module ``train_<name>``,
+    loaded once per process and shared by whoever asks for it (a script that runs another one,
+    as the defender's and the exploitability runs run ``train/adversary.py``)."""
+    key = f"train_{Path(path).stem}"
+    if key not in sys.modules:
+        spec = importlib.util.spec_from_file_location(key, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[key] = module  # dataclasses look their module up there
+        try:
+            spec.loader.exec_module(module)
+        except BaseException:
+            del sys.modules[key]
+            raise
+    return sys.modules[key]
 
 
 def fail(message: object) -> NoReturn:
@@ -545,6 +564,7 @@ __all__ = [
     "atomic_save_model", "atomic_save_normalization", "atomic_write_bytes", "atomic_write_json",
     "begin_run", "check_choices", "check_layers", "check_ranges", "check_rollout",
     "checkpoints", "default_run_name", "env_mode", "explicit_flags", "fail",
-    "flag", "latest_run", "load_newest", "make_env_options", "note_unreadable", "open_run",
+    "flag", "latest_run", "load_newest", "load_script", "make_env_options", "note_unreadable",
+    "open_run",
     "parse_args", "planned_timesteps", "read_run_args", "resumed_args", "vecnormalize_path",
 ]

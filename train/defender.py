@@ -46,7 +46,6 @@ and the alarm rate.
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import pickle
 import re
@@ -102,6 +101,7 @@ from rhpc_env.training import (  # noqa: E402
     fail,
     latest_run,
     load_newest,
+    load_script,
     make_env_options,
     note_unreadable,
     open_run,
@@ -349,16 +349,6 @@ def defender_phase(args: Args, model: PPO | None, stats: VecNormalize | None,
     return model
 
 
-def adversary_script():
-    """``train/adversary.py`` as a module (loaded once): the best responses use its recipe and
-    defaults."""
-    name = "train_adversary"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "train" / "adversary.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module  # dataclasses look their module up there
-        spec.loader.exec_module(module)
-    return sys.modules[name]
 
 
 def attacker_phase(args: Args, defender_path: Path, folder: Path, seed: int) -> Path:
@@ -371,7 +361,7 @@ def attacker_phase(args: Args, defender_path: Path, folder: Path, seed: int) -> 
             "--n-steps", str(args.n_steps), "--batch-size", str(args.batch_size),
             "--n-epochs", str(args.n_epochs), "--eval-seeds", str(args.attacker_eval_seeds),
             "--threads", str(args.threads), "--out", str(folder), "--run-name", "attacker"]
-    code = adversary_script().main(argv)
+    code = load_script(ROOT / "train" / "adversary.py").main(argv)
     if code != 0 or not (run / "model.zip").is_file():
         raise RunError(f"the attacker phase in {run} did not finish (exit {code})")
     return run / "model.zip"
