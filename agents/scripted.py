@@ -115,12 +115,11 @@ class ScriptedAttackPolicy:
         o = np.asarray(obs, dtype=np.float64)
         phi = self.injection(o)
         b = phi.shape[0]
+        rows = np.atleast_2d(o)
         if self.form == "rate":
-            current = np.atleast_2d(o)[:, self.idx["phi"]] * self.phi_max
-            a = (phi - current) / self.phi_max
+            a = (phi - rows[:, self.idx["phi"]] * self.phi_max) / self.phi_max
         elif self.form == "hold":
-            o2 = np.atleast_2d(o)
-            a = (o2[:, self.idx["sent"]] + phi - o2[:, self.idx["received"]]) / self.phi_max
+            a = (rows[:, self.idx["sent"]] + phi - rows[:, self.idx["received"]]) / self.phi_max
         else:
             a = phi / self.phi_max
         a = np.clip(a, -1.0, 1.0).reshape(b, -1).astype(np.float32)

@@ -346,6 +346,16 @@ def latest_run(root: Path) -> str:
     return runs[-1].parent.name
 
 
+def model_file(path: Path, files: tuple[str, ...]) -> Path | None:
+    """The model ``path`` names: itself, the first of ``files`` in it (a run folder) or in the
+    run ``latest.json`` names (a root of run folders; a :class:`RunError` when it has none)."""
+    if path.is_file():
+        return path
+    if path.is_dir() and not (path / "args.json").is_file():
+        path = path / latest_run(path)
+    return next((path / f for f in files if (path / f).is_file()), None)
+
+
 def read_run_args(folder: Path) -> dict[str, Any]:
     """A run folder's ``args.json``."""
     path = folder / "args.json"
@@ -564,7 +574,8 @@ __all__ = [
     "atomic_save_model", "atomic_save_normalization", "atomic_write_bytes", "atomic_write_json",
     "begin_run", "check_choices", "check_layers", "check_ranges", "check_rollout",
     "checkpoints", "default_run_name", "env_mode", "explicit_flags", "fail",
-    "flag", "latest_run", "load_newest", "load_script", "make_env_options", "note_unreadable",
+    "flag", "latest_run", "load_newest", "load_script", "make_env_options", "model_file",
+    "note_unreadable",
     "open_run",
     "parse_args", "planned_timesteps", "read_run_args", "resumed_args", "vecnormalize_path",
 ]

@@ -66,6 +66,7 @@ from stable_baselines3 import PPO  # noqa: E402
 from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize  # noqa: E402
 
 from agents import NoAttack, ScriptedAttackPolicy, load_sb3_policy  # noqa: E402
+from agents.loader import normalizer_path  # noqa: E402
 from agents.policies import ConstantFeatures  # noqa: E402
 from rhpc_env.config import ConfigError  # noqa: E402
 from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
@@ -75,6 +76,7 @@ from rhpc_env.evaluation import (  # noqa: E402
     Matchup,
     evaluate,
     model_options,
+    options_path,
     paired_difference_ci,
     save_options,
     saved_options,
@@ -99,10 +101,10 @@ from rhpc_env.training import (  # noqa: E402
     env_mode,
     explicit_flags,
     fail,
-    latest_run,
     load_newest,
     load_script,
     make_env_options,
+    model_file,
     note_unreadable,
     open_run,
     parse_args,
@@ -199,17 +201,12 @@ def validate(args: Args) -> None:
 
 
 def attacker_file(given: str) -> Path | None:
-    """The model ``given`` names: a file, a run folder's ``model.zip``, or that of the run a
-    root's ``latest.json`` names (None when there is none)."""
-    path = Path(given)
-    if path.is_file():
-        return path
-    if path.is_dir() and not (path / "model.zip").is_file() and (path / "latest.json").is_file():
-        try:
-            path = path / latest_run(path)
-        except RunError:
-            return None
-    return path / "model.zip" if (path / "model.zip").is_file() else None
+    """The attacker ``given`` names: a ``.zip``, a run folder's ``model.zip`` or that of the run
+    a root's ``latest.json`` names (None when there is none)."""
+    try:
+        return model_file(Path(given), ("model.zip",))
+    except RunError:
+        return None
 
 
 def scenario(args: Args) -> str:
@@ -393,7 +390,8 @@ def save_state(folder: Path, r: int, defender: PPO, attacker_path: Path) -> None
     atomic_write_json(folder / "state.json", {
         "rounds_done": r, "round": f"rounds/round_{r:03d}",
         "defender_steps": int(defender.num_timesteps),
-        "attacker_steps": int(PPO.load(attacker_path, device="cpu").num_timesteps)})
+        "attacker_steps": int(json.loads((attacker_path.parent / "report.json").read_text())[
+            "total_timesteps"])})
 
 
 def resumed(folder: Path) -> tuple[int, PPO, VecNormalize]:
@@ -557,9 +555,9 @@ def main(argv: list[str] | None = None) -> int:
           f"seeds: it is the run's defender")
     train_s = time.perf_counter() - start
     d_path = folder / "defender.zip"
-    for extra in ("defender.zip", "defender.env.json", "defender.obs_norm.npz",
-                  "defender.vecnormalize.pkl"):
-        atomic_write_bytes(folder / extra, (round_folder(folder, chosen) / extra).read_bytes())
+    source = round_folder(folder, chosen) / "defender.zip"
+    for path in (source, options_path(source), normalizer_path(source), vecnormalize_path(source)):
+        atomic_write_bytes(folder / path.name, path.read_bytes())
     rep = report(args, d_path, learned)
     rep.update(rounds=total, selected_round=chosen, train_seconds=train_s,
                worst_shortfall={r - 1: max(v["shortfall"] for v in m.values())

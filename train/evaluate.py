@@ -62,8 +62,8 @@ from rhpc_env.training import (  # noqa: E402
     check_ranges,
     fail,
     flag,
-    latest_run,
     make_env_options,
+    model_file,
     parse_args,
 )
 
@@ -181,16 +181,6 @@ def resolve_models(args: Args) -> Args:
             paths[label] = str(path)
         resolved[name] = paths
     return dataclasses.replace(args, **resolved)
-
-
-def model_file(path: Path, files: tuple[str, ...]) -> Path | None:
-    """The model ``path`` names: itself, the first of ``files`` in it (a run folder) or in the
-    run ``latest.json`` names (a root of run folders)."""
-    if path.is_file():
-        return path
-    if path.is_dir() and not (path / "args.json").is_file():
-        path = path / latest_run(path)
-    return next((path / f for f in files if (path / f).is_file()), None)
 
 
 def cells(args: Args) -> list[Matchup]:
