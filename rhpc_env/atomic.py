@@ -55,3 +55,23 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 def atomic_write_json(path: Path, obj: Any) -> None:
     """Write ``obj`` as indented JSON to ``path`` atomically."""
     atomic_write_bytes(path, (json.dumps(obj, indent=2, default=float) + "\n").encode())
+
+
+def check_writable_folder(folder: Path, what: str) -> None:
+    """Raise :class:`NotWritableError` naming ``what`` (a flag such as ``--out``) unless
+    ``folder`` (created if missing) accepts a file; probes with a temporary file that is
+    removed at once. Call it before any work, so that a read-only or missing
+    output folder is refused up front instead of after the results are computed."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".write-probe.")
+        os.close(fd)
+        Path(tmp).unlink()
+    except OSError as err:
+        raise NotWritableError(f"{what}: cannot write into {folder} ({err.strerror or err})") \
+            from None
+
+
+class NotWritableError(Exception):
+    """An output folder that does not accept files; the message names the flag and the folder."""

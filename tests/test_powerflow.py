@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rhpc_env.grid.powerflow import BLAS_BATCH, build_feeder, solve
+from rhpc_env.grid.powerflow import build_feeder, solve
 from rhpc_env.grid.reference import compare_with_pandapower, random_operating_points
 
 N_POINTS = 200
@@ -22,18 +22,38 @@ def test_agrees_with_pandapower_on_random_points(scenario):
     assert dp.max() <= 1e-6, f"max slack P error {dp.max():.3g} MW"
 
 
-def test_blas_batch_rows_equal_compiled_single_solves(scenario):
+def test_a_row_solves_to_the_same_bits_alone_and_in_any_batch(scenario):
+    """One compiled loop for every batch size: each row is iterated to its own convergence,
+    so its voltages and powers do not depend on the batch it is solved in, cold or warm."""
     feeder = build_feeder(scenario)
     rng = np.random.default_rng(7)
-    n = 2 * BLAS_BATCH
+    n = 48
     pl, ql, ps, qs = random_operating_points(
         scenario, feeder.base_p_load_mw, feeder.base_q_load_mvar, n, rng
     )
-    batch = solve(feeder, pl, ql, ps, qs)  # the BLAS path
-    for row in (0, 5, n - 1):  # the compiled path, one row at a time
-        single = solve(feeder, pl[row:row + 1], ql[row:row + 1], ps[row:row + 1], qs[row:row + 1])
-        np.testing.assert_allclose(single.vm_pu[0], batch.vm_pu[row], atol=1e-9)
-        np.testing.assert_allclose(single.p_dg_mw[0], batch.p_dg_mw[row], atol=1e-8)
+    batch = solve(feeder, pl, ql, ps, qs)
+    warm = solve(feeder, pl * 1.01, ql, ps, qs, v_start=batch.v_complex)
+    for row in (0, 5, n - 1):
+        one = slice(row, row + 1)
+        single = solve(feeder, pl[one], ql[one], ps[one], qs[one])
+        single_warm = solve(feeder, pl[one] * 1.01, ql[one], ps[one], qs[one],
+                            v_start=single.v_complex)
+        for got, want in ((single, batch), (single_warm, warm)):
+            np.testing.assert_array_equal(got.v_complex[0], want.v_complex[row])
+            np.testing.assert_array_equal(got.p_dg_mw[0], want.p_dg_mw[row])
+            np.testing.assert_array_equal(got.q_dg_mvar[0], want.q_dg_mvar[row])
+
+
+def test_z_bus_is_the_inverse_of_y_ll(scenario):
+    """The compiled Gauss-Jordan Z_LL (no LAPACK: its rounding depends on the BLAS kernel)
+    inverts Y_LL to 1e-12, and the no-load voltages solve Y_LL V_nl = -Y_Ls V_s."""
+    feeder = build_feeder(scenario)
+    pq, s = feeder.pq_buses, feeder.slack_bus
+    y_ll = feeder.ybus[np.ix_(pq, pq)]
+    z = feeder.z_ext[:, :-1].T
+    np.testing.assert_allclose(z @ y_ll, np.eye(len(pq)), atol=1e-12)
+    v_nl = feeder.v_nl_ext[:-1]
+    np.testing.assert_allclose(y_ll @ v_nl, -feeder.ybus[pq, s] * feeder.v_slack, atol=1e-10)
 
 
 def test_power_balance_every_point(scenario):

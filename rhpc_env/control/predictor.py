@@ -11,8 +11,8 @@ Two predictors:
 
 * ``hold``: the last value used (zero-order hold).
 * ``lstm``: the paper's LSTM predictor (Algorithm 1), run statefully, one cell step per
-  simulation step over all links at once (compiled kernels around numpy's matmul and tanh, whose
-  float32 rounding the cell keeps, in chunks of links); the simulator runs it on the
+  simulation step over all links at once (compiled kernels, in chunks of links; see
+  "Reproducibility" below); the simulator runs it on the
   communication graph's links only (``links``), off them the estimate is never used. Its
   inputs are the value used, its first difference and the staleness (steps since the last
   fresh packet, the paper's t_local); it predicts the increment over the last value,
@@ -24,6 +24,15 @@ Shapes: ``shape`` is any leading shape of independent links, e.g. ``(B, N, N)`` 
 arrays [batch, receiver, sender]; values carry a trailing axis of 2 (P, Q). States are immutable
 (:meth:`update` returns a new one), so they can be copied, stored and spliced with
 :meth:`PredictorState.where` (e.g. to reset some batch members).
+
+Reproducibility: the cell's arithmetic is the same on every machine and for every batch. Its
+products are chains of fused multiply-adds in a fixed order (:func:`_matmul_into`, not BLAS,
+whose kernels (Haswell, SkylakeX, Zen, ...) and batch-size paths round differently) and its
+tanh is :func:`_tanh`, built from IEEE basic operations only (not numpy's SIMD tanh, which
+rounds differently on AVX2 and older CPUs, nor the C library's). The compiled loops are not
+``fastmath``, so the compiler neither reorders nor fuses their floating-point operations: a
+link's prediction is bit for bit the same alone, in any batch and under any BLAS kernel or
+numpy SIMD target (``tests/test_predictor.py``, and ``.ci/run``'s forced ``OPENBLAS_CORETYPE``).
 
 Robustness: values are sanitised before use (NaN -> the current prediction, +-inf and huge
 values clipped to +-``VALUE_LIMIT``) and the LSTM's normalised inputs are clipped to
@@ -60,8 +69,7 @@ N_FEATURES = 5
 CHUNK = 1024
 """Links per pass of the cell (at most): a chunk's gate rows (4H x CHUNK) stay in cache between
 the products, the tanh and the cell update. The result does not depend on it: every link's
-arithmetic is its own (BLAS's gemm computes every column alike; no chunk has a single column,
-for which numpy would call gemv instead)."""
+arithmetic is its own."""
 
 
 def _chunks(m: int) -> list[int]:
@@ -193,9 +201,8 @@ def _fma(typingctx, a, b, c):  # pragma: no cover (compiled)
 @numba.njit(cache=True)
 def _matmul_into(w, u, out):  # pragma: no cover (compiled)
     """out = w @ u (w (M, K), u (K, n), out (M, n)) in the cell's dtype, each entry a chain of
-    fused multiply-adds over k in order from 0: numpy's matmul (BLAS gemm) bit for bit, and
-    the same for every n (BLAS switches to gemv for a single column). Used for the small head
-    (M = 2), where BLAS's call costs more than the products; the gates stay BLAS's."""
+    fused multiply-adds over k in order from 0, whatever n (the loop over a row's n entries
+    vectorises; each entry's chain stays in order)."""
     for i in range(out.shape[0]):
         for k in range(out.shape[1]):
             out[i, k] = 0.0
@@ -203,6 +210,73 @@ def _matmul_into(w, u, out):  # pragma: no cover (compiled)
             wf = w[i, f]
             for k in range(out.shape[1]):
                 out[i, k] = _fma(wf, u[f, k], out[i, k])
+
+
+LN2_HI = 6.93147180369123816490e-01
+"""ln 2's leading bits (its last 32 bits zero, so n * LN2_HI is exact for |n| < 2**20)."""
+LN2_LO = 1.90821492927058770002e-10
+"""ln 2 - LN2_HI."""
+_INV_FACTORIAL = (
+    1.0,
+    0.5,
+    0.16666666666666666,
+    0.041666666666666664,
+    0.008333333333333333,
+    0.001388888888888889,
+    0.0001984126984126984,
+    2.48015873015873e-05,
+    2.7557319223985893e-06,
+    2.755731922398589e-07,
+    2.505210838544172e-08,
+    2.08767569878681e-09,
+    1.6059043836821613e-10,
+)
+"""1 / k! for k = 1 .. 13: the Taylor coefficients of expm1; the first omitted term on
+|r| <= ln(2) / 2 is below 4e-18 of the sum."""
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _pow2(n):  # pragma: no cover (compiled)
+    """2**n for a whole n in [0, 63], exactly, by the bits of n (selects, no table, so that the
+    loops around it vectorise)."""
+    scale = 1.0
+    for bit in (32.0, 16.0, 8.0, 4.0, 2.0, 1.0):
+        take = n >= bit
+        n = n - bit if take else n
+        scale = scale * (2.0 ** bit) if take else scale
+    return scale
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _tanh(x):  # pragma: no cover (compiled)
+    """tanh(x) in float64 to about 1e-15 relative, from IEEE basic operations only, so that it
+    gives the same bits on every CPU, and without branches, so that its loops vectorise:
+    tanh|x| = e / (e + 2) with e = expm1(2|x|) = 2**n expm1(r) + (2**n - 1), 2|x| = n ln 2 + r
+    (Cody-Waite, |r| <= ln(2) / 2) and expm1(r) by its Taylor series (Horner); 2|x| is capped
+    at 44 (tanh = 1 in float64 from |x| = 19.1 on); NaN stays NaN. ``error_model="numpy"``
+    drops numba's division check (which stops vectorisation), not any rounding."""
+    y = 2.0 * abs(x)
+    y = y if y < 44.0 else 44.0  # NaN -> 44 too (replaced below)
+    n = np.floor(y * 1.4426950408889634 + 0.5)
+    r = (y - n * LN2_HI) - n * LN2_LO
+    c = _INV_FACTORIAL
+    p = c[12]
+    for k in range(11, -1, -1):
+        p = p * r + c[k]
+    scale = _pow2(n)
+    e = scale * (p * r) + (scale - 1.0)
+    t = e / (e + 2.0)
+    t = -t if x < 0 else t
+    return x if x != x else t
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _tanh_into(z, out):  # pragma: no cover (compiled)
+    """out = tanh(z) elementwise (2-D arrays of one shape), computed in float64 by
+    :func:`_tanh` and rounded once to out's dtype."""
+    for i in range(z.shape[0]):
+        for k in range(z.shape[1]):
+            out[i, k] = _tanh(np.float64(z[i, k]))
 
 
 @numba.njit(cache=True)
@@ -451,8 +525,7 @@ class LSTMPredictor(Predictor):
         self, state: PredictorState, value: np.ndarray, fresh: np.ndarray
     ) -> PredictorState:
         # The links go through the cell a chunk at a time, hidden-major within a chunk (each
-        # gate a contiguous row) and its gate rows staying in cache. The gates' matmul (BLAS)
-        # and the tanh (SIMD) are numpy's: their float32 rounding is the cell's.
+        # gate a contiguous row) and its gate rows staying in cache.
         w = self.weights
         h_old, c_old = (np.ascontiguousarray(a).reshape(-1, self._hid) for a in (state.h, state.c))
         # off the recurrent links the estimate is the value used (hold) and h = c = 0
@@ -464,10 +537,10 @@ class LSTMPredictor(Predictor):
         for c0, (u, t, c, tanh_c, h, head) in self._chunk_buffers(len(cells)):
             _lstm_inputs(v2, last, age1, self._gain, self._offset, w.age_max, w.input_clip,
                          h_old, cells, c0, u)
-            np.matmul(self._w, u, out=t)
-            np.tanh(t, out=t)
+            _matmul_into(self._w, u, t)
+            _tanh_into(t, t)
             _lstm_cell(t, c_old, cells, c0, c)
-            np.tanh(c, out=tanh_c)
+            _tanh_into(c, tanh_c)
             _lstm_output(t, c, tanh_c, cells, c0, self._wo, self._bo, self._out_scale, v2,
                          h_new, c_new, h, head, pred2)
         shape = new_age.shape + (self._hid,)

@@ -52,7 +52,6 @@ from rhpc_env.control import attention as att
 from rhpc_env.envs import kernels
 from rhpc_env.envs.suite import NONE, AttackSuite, resolve_attack_names
 from rhpc_env.errors import ConfigError
-from rhpc_env.grid.powerflow import BLAS_BATCH
 
 ROLES = ("attacker", "defender")
 OBS_CLIP = 1e6
@@ -430,7 +429,7 @@ class RHPCCore:
         # Below BLAS_BATCH rows the power flow runs compiled and the only BLAS call is the
         # LSTM's small gate product, which OpenBLAS keeps on one thread: no limit needed
         # (setting and restoring it costs ~8 us a step).
-        self._blas = _BlasLimit(options.blas_threads if self.R >= BLAS_BATCH else None)
+        self._blas = _BlasLimit(None)  # TODO(lead): BLAS is off the step path; remove
 
         # Attacker slots: the fixed list of compromised links, or per_node per receiver.
         fdi = cfg.fdi

@@ -339,19 +339,65 @@ def _ldl_columns(y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     """Y = L D L^T of a complex symmetric ``y`` without pivoting (stable here: j Y has a
     positive definite real part), L's strictly lower part by columns (col_ptr, row_idx, l_val)
     and 1 / D. Exact zeros of L (no fill) are dropped."""
-    a = y.astype(complex)
-    n = len(a)
-    col_ptr, rows, vals, d = [0], [], [], np.empty(n, dtype=complex)
+    lower, d = _ldl_dense(np.ascontiguousarray(y, dtype=complex))
+    n = len(d)
+    col_ptr, rows, vals = [0], [], []
     for k in range(n):
-        d[k] = a[k, k]
-        col = a[k + 1:, k] / d[k]
-        a[k + 1:, k + 1:] -= np.outer(col, a[k, k + 1:])
-        nz = np.flatnonzero(col)
-        rows.extend(k + 1 + nz)
-        vals.extend(col[nz])
+        nz = k + 1 + np.flatnonzero(lower[k + 1:, k])
+        rows.extend(nz)
+        vals.extend(lower[nz, k])
         col_ptr.append(len(rows))
     return (np.array(col_ptr), np.array(rows, dtype=np.int64), np.array(vals, dtype=complex),
-            1.0 / d)
+            _reciprocal(d))
+
+
+@numba.njit(cache=True)
+def _ldl_dense(a):  # pragma: no cover (compiled)
+    """The elimination of :func:`_ldl_columns`, compiled so that its complex arithmetic is the
+    same on every CPU (numpy's complex multiply rounds differently with and without FMA):
+    L's strictly lower part (in a copy of ``a``'s lower triangle; the rest is scratch) and D."""
+    a = a.copy()
+    n = a.shape[0]
+    d = np.empty(n, dtype=np.complex128)
+    for k in range(n):
+        d[k] = a[k, k]
+        for i in range(k + 1, n):
+            a[i, k] = a[i, k] / d[k]
+        for i in range(k + 1, n):
+            lik = a[i, k]
+            for j in range(k + 1, n):
+                a[i, j] -= lik * a[k, j]
+    return a, d
+
+
+@numba.njit(cache=True)
+def _reciprocal(d):  # pragma: no cover (compiled)
+    """1 / d elementwise, compiled (see :func:`_ldl_dense`)."""
+    out = np.empty_like(d)
+    for k in range(d.shape[0]):
+        out[k] = 1.0 / d[k]
+    return out
+
+
+@numba.njit(cache=True)
+def _times(a, b):  # pragma: no cover (compiled)
+    """a * b for complex (B, n) a and (B, 1) or (B, n) b, compiled (see :func:`_ldl_dense`)."""
+    out = np.empty_like(a)
+    for r in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out[r, j] = a[r, j] * b[r, j if b.shape[1] > 1 else 0]
+    return out
+
+
+@numba.njit(cache=True)
+def _magnitude(a):  # pragma: no cover (compiled)
+    """|a| elementwise for complex (B, n) a, compiled (numpy's complex abs is SIMD code that
+    rounds differently on AVX2 and older CPUs)."""
+    out = np.empty(a.shape)
+    for r in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out[r, j] = abs(a[r, j])
+    return out
 
 
 def initialise(
@@ -374,7 +420,7 @@ def initialise(
     e = v_gfm + 1j * model.x_c * np.conj(s_e / v_gfm)
     if model.islanded:
         turn = np.exp(-1j * np.angle(e[:, model.reference]))[:, None]
-        v, e = v * turn, e * turn
+        v, e = _times(v, turn), _times(e, turn)
     delta = np.angle(e)
     if model.islanded:
         delta[:, model.reference] = 0.0
@@ -382,7 +428,7 @@ def initialise(
     state = DynamicsState(
         p_m_mw=flow.p_dg_mw[:, gfm], q_m_mvar=q_m, delta_rad=delta,
         p_gfl_mw=p_cmd[:, gfl], q_gfl_mvar=q_cmd[:, gfl],
-        v_0_pu=np.abs(e) - model.n_q * (q_set_mvar[:, gfm] - q_m), v=v)
+        v_0_pu=_magnitude(e) - model.n_q * (q_set_mvar[:, gfm] - q_m), v=v)
     state, out = _run(model, state, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, 0)
     out.converged &= flow.converged
     return state, out

@@ -8,10 +8,12 @@ batch of B microgrids at once,
 
 the implicit Z-bus (Gauss) iteration with one slack bus s, warm-started from the previous step's
 voltages. It converges linearly (about 7 to 9 iterations to 1e-9 pu on this feeder from a flat
-start, fewer warm). Small batches run a compiled loop (numba), large ones one batched complex
-matmul (BLAS) per iteration with the elementwise rest of the iteration in one compiled pass
-(numpy's complex arithmetic bit for bit); ``rhpc_env.bench powerflow`` measures both against
-pandapower.
+start, fewer warm). One compiled loop (numba) solves the batch row by row, each row to its own
+convergence; ``rhpc_env.bench powerflow`` measures it against pandapower. Nothing on this path
+calls BLAS or numpy's SIMD complex arithmetic, and the compiled code is not ``fastmath``: Z_LL
+itself is built by :func:`_z_bus` (Gauss-Jordan with partial pivoting), so a solution is the
+same bits alone or in any batch, under every BLAS kernel and CPU (numpy's complex multiply and
+OpenBLAS's zgetri/zgemm round differently on AVX2, AVX-512 and older CPUs).
 
 Who supplies the mismatch (``../shared/DESIGN.md`` section 2):
 
@@ -126,10 +128,8 @@ def build_feeder(cfg: ScenarioConfig) -> FeederModel:
     base = float(net.sn_mva)
     slack = int(net.ext_grid.bus.iloc[0])
     pq = np.array([b for b in range(n_bus) if b != slack])
-    zt = np.linalg.inv(ybus[np.ix_(pq, pq)]).T
     v_slack = complex(cfg.network.slack_vm_pu)
-    y_s = ybus[slack, pq]
-    v_nl = -(ybus[pq, slack] * v_slack) @ zt
+    z_ext, v_nl_ext = _z_bus(ybus, pq, slack, v_slack)
     is_gfm = np.array([dg.kind == "gfm" for dg in cfg.dgs])
     inv_mp = np.where(is_gfm, [1.0 / dg.droop_p_hz_per_mw for dg in cfg.dgs], 0.0)
     inv_nq = np.where(is_gfm, [1.0 / dg.droop_q_pu_per_mvar for dg in cfg.dgs], 0.0)
@@ -144,8 +144,7 @@ def build_feeder(cfg: ScenarioConfig) -> FeederModel:
     on_pq = (dg_bus[:, None] == pq[None, :]).astype(float)  # (n_dg, n_pq)
     return FeederModel(
         islanded=islanded, sn_mva=base, n_bus=n_bus, slack_bus=slack, pq_buses=pq, ybus=ybus,
-        z_ext=np.ascontiguousarray(np.column_stack([zt, zt @ y_s * v_slack])),
-        v_nl_ext=np.append(v_nl, (v_nl @ y_s + ybus[slack, slack] * v_slack) * v_slack),
+        z_ext=z_ext, v_nl_ext=v_nl_ext,
         v_slack=v_slack, dg_bus=dg_bus, is_gfm=is_gfm,
         reference=cfg.reference_index if islanded else -1, share_p=share_p, share_q=share_q,
         dg_to_pq=on_pq / base,
@@ -157,7 +156,64 @@ def build_feeder(cfg: ScenarioConfig) -> FeederModel:
     )
 
 
-BLAS_BATCH = 24  # from this batch size on, the numpy/BLAS iteration beats the compiled loop
+@numba.njit(cache=True)
+def _inverse(a):  # pragma: no cover (compiled)
+    """The inverse of a complex square matrix by Gauss-Jordan elimination with partial pivoting,
+    in a fixed order of operations (LAPACK's result depends on the BLAS kernel)."""
+    n = a.shape[0]
+    work = a.copy()
+    inv = np.eye(n, dtype=np.complex128)
+    for col in range(n):
+        pivot = col
+        for r in range(col + 1, n):
+            if abs(work[r, col]) > abs(work[pivot, col]):
+                pivot = r
+        if pivot != col:
+            for j in range(n):
+                work[col, j], work[pivot, j] = work[pivot, j], work[col, j]
+                inv[col, j], inv[pivot, j] = inv[pivot, j], inv[col, j]
+        scale = 1.0 / work[col, col]
+        for j in range(n):
+            work[col, j] *= scale
+            inv[col, j] *= scale
+        for r in range(n):
+            f = work[r, col]
+            if r == col or f == 0:
+                continue
+            for j in range(n):
+                work[r, j] -= f * work[col, j]
+                inv[r, j] -= f * inv[col, j]
+    return inv
+
+
+@numba.njit(cache=True)
+def _z_bus(ybus, pq, slack, v_slack):  # pragma: no cover (compiled)
+    """z_ext = [Z_LL^T | Z_LL^T y_s V_s] and v_nl_ext = [V_nl, (V_nl . y_s + Y_ss V_s) V_s] of
+    :class:`FeederModel`, with Z_LL = Y_LL^-1 (:func:`_inverse`), y_s = Y[s, L] and
+    V_nl = -Z_LL Y[L, s] V_s; every sum in index order."""
+    n = pq.shape[0]
+    y_ll = np.empty((n, n), dtype=np.complex128)
+    for i in range(n):
+        for j in range(n):
+            y_ll[i, j] = ybus[pq[i], pq[j]]
+    z = _inverse(y_ll)
+    z_ext = np.empty((n, n + 1), dtype=np.complex128)
+    v_nl_ext = np.empty(n + 1, dtype=np.complex128)
+    for k in range(n):  # z_ext[k, j] = Z[j, k]: row k of Z^T
+        col = 0j
+        for j in range(n):
+            z_ext[k, j] = z[j, k]
+            col += z[j, k] * ybus[slack, pq[j]]
+        z_ext[k, n] = col * v_slack
+    last = 0j
+    for j in range(n):
+        v = 0j
+        for k in range(n):
+            v += -(ybus[pq[k], slack] * v_slack) * z[j, k]
+        v_nl_ext[j] = v
+        last += v * ybus[slack, pq[j]]
+    v_nl_ext[n] = (last + ybus[slack, slack] * v_slack) * v_slack
+    return z_ext, v_nl_ext
 
 
 def solve(
@@ -174,169 +230,20 @@ def solve(
     their limits); in islanded mode the GFMs add their droop share of the mismatch on top.
     ``v_start`` (B, n_bus) complex warm-starts the iteration (default: flat start).
 
-    Two implementations of the same iteration: a compiled loop (numba) for small batches, where
-    numpy's per-call overhead dominates, and batched numpy/BLAS from ``BLAS_BATCH`` rows on.
-    The compiled loop iterates each row to its own convergence; the BLAS path iterates the batch
-    until its slowest row converges. Both stop at the same tolerance.
+    Each row iterates to its own convergence in one compiled loop, so that a row's result does
+    not depend on the batch it is solved in (bit for bit), nor on the machine's BLAS (none is
+    called).
     """
-    batch = p_load_mw.shape[0]
     warm = v_start is not None
     v0 = v_start if warm else np.empty((0, model.n_bus), dtype=complex)
-    if batch < BLAS_BATCH:
-        *arrays, converged, iterations = _solve_loop(
-            p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, v0, warm, model.dg_to_pq,
-            model.pq_buses, model.slack_bus, model.reference, model.ybus, model.sn_mva,
-            model.v_slack, model.z_ext, model.v_nl_ext, model.islanded, model.share_conj,
-            model.share_pq_total, model.tol_pu, model.max_iter, model.share_p, model.share_q,
-            model.inv_droop_sum_mw_per_hz)
-    else:
-        out, mismatch, converged, iterations = _zbus_blas(
-            model, p_set_mw, q_set_mvar, p_load_mw, q_load_mvar, v_start)
-        arrays = _result_arrays(
-            out, mismatch, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, model.pq_buses,
-            model.slack_bus, model.reference, model.v_slack, model.sn_mva, model.islanded,
-            model.share_p, model.share_q, model.inv_droop_sum_mw_per_hz)
+    *arrays, converged, iterations = _solve_loop(
+        p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, v0, warm, model.dg_to_pq,
+        model.pq_buses, model.slack_bus, model.reference, model.ybus, model.sn_mva,
+        model.v_slack, model.z_ext, model.v_nl_ext, model.islanded, model.share_conj,
+        model.share_pq_total, model.tol_pu, model.max_iter, model.share_p, model.share_q,
+        model.inv_droop_sum_mw_per_hz)
     return PowerFlowResult(*arrays, p_load_mw=p_load_mw, q_load_mvar=q_load_mvar,
                            converged=converged, iterations=iterations)
-
-
-def _zbus_blas(
-    model: FeederModel, p_set: np.ndarray, q_set: np.ndarray, p_load: np.ndarray,
-    q_load: np.ndarray, v_start: np.ndarray | None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """The fixed point over the whole batch: one BLAS matmul per iteration, the elementwise
-    work of an iteration in one compiled pass (:func:`_zbus_update`)."""
-    warm = v_start is not None
-    if warm:  # V_s (Y_s . V), the last column of the start
-        slack_start = v_start @ model.ybus[model.slack_bus] * model.v_slack
-    else:
-        v_start, slack_start = np.empty((0, 0), dtype=complex), np.empty(0, dtype=complex)
-    out, mismatch, offset, cs_fixed, cur, converged = _zbus_start(
-        p_set, q_set, p_load, q_load, v_start, slack_start, warm, model.pq_buses,
-        model.slack_bus, max(model.reference, 0), model.sn_mva, model.v_slack, model.dg_to_pq,
-        model.islanded, model.share_conj, model.share_pq_total)
-    iterations = 0
-    with np.errstate(all="ignore"):
-        for iterations in range(1, model.max_iter + 1):  # noqa: B007 (the count is reported)
-            prev = out
-            out = cur @ model.z_ext
-            converged = _zbus_update(out, prev, model.v_nl_ext, model.tol_pu, model.islanded,
-                                     mismatch, offset, model.share_pq_total, cs_fixed,
-                                     model.share_conj, cur)
-            if converged.all():
-                break
-    return out, mismatch, converged, iterations
-
-
-@numba.njit(cache=True)
-def _cdiv(ar, ai, br, bi):  # pragma: no cover (compiled)
-    """(ar + i ai) / (br + i bi) as numpy divides complex numbers (Smith's algorithm with the
-    reciprocal of the scaled denominator), bit for bit."""
-    if abs(br) >= abs(bi):
-        if br == 0 and bi == 0:
-            return complex(ar / abs(br), ai / abs(br))
-        rat = bi / br
-        scl = 1.0 / (br + bi * rat)
-        return complex((ar + ai * rat) * scl, (ai - ar * rat) * scl)
-    rat = br / bi
-    scl = 1.0 / (bi + br * rat)
-    return complex((ar * rat + ai) * scl, (ai * rat - ar) * scl)
-
-
-@numba.njit(cache=True)
-def _injection_update(out, b, mismatch, cs_fixed, share_conj, islanded,
-                      cur):  # pragma: no cover (compiled)
-    """Row b of the next iteration's currents cur = cs / conj(V_L), cs = cs_fixed + (m_P, m_Q)
-    @ share_conj (islanded; else cs_fixed). numpy's product and division bit for bit: each
-    share_conj row is real (P) or imaginary (Q), so each part of the product is one rounding."""
-    m_p, m_q = mismatch[b, 0], mismatch[b, 1]
-    for j in range(cur.shape[1]):
-        c = cs_fixed[b, j]
-        if islanded:
-            s0, s1 = share_conj[0, j], share_conj[1, j]
-            c = complex(c.real + (m_p * s0.real + m_q * s1.real),
-                        c.imag + (m_p * s0.imag + m_q * s1.imag))
-        cur[b, j] = _cdiv(c.real, c.imag, out[b, j].real, -out[b, j].imag)
-
-
-@numba.njit(cache=True)
-def _zbus_start(p_set, q_set, p_load, q_load, v_start, slack_start, warm, pq, slack, ref, base,
-                v_slack, dg_to_pq, islanded, share_conj, share_total):  # pragma: no cover
-    """The start of the BLAS iteration: ``out`` (B, n_pq + 1) (PQ voltages and V_s Y_s . V; flat
-    or warm), the mismatch estimate (warm islanded: at the start voltages), the slack offset,
-    the fixed conjugate PQ injections cs_fixed (pu), the first currents and the rows whose
-    start is finite. Each DG is alone on its bus (config), so every entry of s_set @ dg_to_pq
-    is one product, as numpy's matmul rounds it."""
-    batch, n_pq, n_dg = p_set.shape[0], pq.shape[0], p_set.shape[1]
-    out = np.empty((batch, n_pq + 1), dtype=np.complex128)
-    mismatch = np.zeros((batch, 2))
-    offset = np.empty(batch, dtype=np.complex128)
-    cs_fixed = np.empty((batch, n_pq), dtype=np.complex128)
-    cur = np.empty((batch, n_pq), dtype=np.complex128)
-    finite = np.empty(batch, dtype=np.bool_)
-    inv_base = 1.0 / base
-    for b in range(batch):
-        for k in range(n_pq):
-            out[b, k] = v_start[b, pq[k]] if warm else v_slack
-        out[b, n_pq] = slack_start[b] if warm else 0j
-        # load + losses - setpoints = slack injection + (its bus's load - reference setpoint)
-        offset[b] = _cdiv(p_load[b, slack] - p_set[b, ref], q_load[b, slack] - q_set[b, ref],
-                          base, 0.0)
-        for k in range(n_pq):
-            inj_p, inj_q = 0.0, 0.0
-            for g in range(n_dg):
-                if dg_to_pq[g, k] != 0.0:
-                    inj_p, inj_q = p_set[b, g] * dg_to_pq[g, k], q_set[b, g] * dg_to_pq[g, k]
-            bus = pq[k]
-            cs_fixed[b, k] = complex(inj_p - p_load[b, bus] * inv_base,
-                                     -(inj_q - q_load[b, bus] * inv_base))
-        if islanded and warm:  # start from the warm-start voltages' mismatch
-            o = out[b, n_pq]
-            mismatch[b, 0] = (o.real + offset[b].real) / (1.0 - share_total[0])
-            mismatch[b, 1] = (-o.imag + offset[b].imag) / (1.0 - share_total[1])
-        ok = True
-        for k in range(n_pq + 1):
-            ok = ok and abs(out[b, k].real) < np.inf and abs(out[b, k].imag) < np.inf
-        finite[b] = ok
-        _injection_update(out, b, mismatch, cs_fixed, share_conj, islanded and warm, cur)
-    return out, mismatch, offset, cs_fixed, cur, finite
-
-
-@numba.njit(cache=True)
-def _zbus_update(out, prev, v_nl_ext, tol, islanded, mismatch, offset, share_total, cs_fixed,
-                 share_conj, cur):  # pragma: no cover (compiled)
-    """After an iteration's matmul, in place: out += v_nl_ext; islanded, the next mismatch
-    estimate (its gain is only the losses' sensitivity: the shares injected at the PQ buses
-    are counted with the current estimate and cancel what the slack no longer supplies); and,
-    unless every row has converged, the next currents into cur. Returns per row whether
-    max_j |out - prev| < tol (NaN: False): |d| is compared through |d|^2 where that is
-    unambiguous (away from tol^2 by far more than its rounding) and by hypot where it is close,
-    the decision of ``np.abs(out - prev).max(-1) < tol``."""
-    rows, cols = out.shape
-    below = np.empty(rows, dtype=np.bool_)
-    fast = 1e-150 < tol < 1e150  # tol^2 neither under- nor overflows
-    lo, hi = tol * tol * (1.0 - 1e-9), tol * tol * (1.0 + 1e-9)
-    done = True
-    for b in range(rows):
-        ok = True
-        for j in range(cols):
-            o = out[b, j] + v_nl_ext[j]
-            out[b, j] = o
-            dr, di = o.real - prev[b, j].real, o.imag - prev[b, j].imag
-            if ok:
-                sq = dr * dr + di * di
-                if not (fast and sq < lo):
-                    ok = (not (fast and sq > hi)) and math.hypot(dr, di) < tol
-        below[b] = ok
-        done = done and ok
-        if islanded:
-            o = out[b, cols - 1]
-            mismatch[b, 0] = (o.real + offset[b].real) + mismatch[b, 0] * share_total[0]
-            mismatch[b, 1] = (-o.imag + offset[b].imag) + mismatch[b, 1] * share_total[1]
-    if not done:
-        for b in range(rows):
-            _injection_update(out, b, mismatch, cs_fixed, share_conj, islanded, cur)
-    return below
 
 
 @numba.njit(cache=True)
@@ -450,8 +357,8 @@ def _zbus_loop(p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack,
 def _solve_loop(p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack, ref, ybus, base,
                 v_slack, z_ext, v_nl_ext, islanded, share_conj, share_total, tol, max_iter,
                 share_p, share_q, inv_droop_sum):  # pragma: no cover (compiled)
-    """:func:`_zbus_loop` and :func:`_result_arrays` in one call (small batches: every call
-    from Python costs): the result arrays, converged and the most iterations of a row."""
+    """:func:`_zbus_loop` and :func:`_result_arrays` in one call: the result arrays, converged
+    and the most iterations of a row."""
     out, mismatch, converged, iterations = _zbus_loop(
         p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack, max(ref, 0), ybus,
         base, v_slack, z_ext, v_nl_ext, islanded, share_conj, share_total, tol, max_iter)

@@ -7,12 +7,21 @@ change nothing.
 
 Cases: both modes x the four protocols x both predictors with the scripted exponential attack
 from ``START_S`` (150 steps, batch of seeds [3, 7, 3] with the last an attack-free twin of the
-first), plus variants that reach the other branches: external injections of 1e12 / 1e20 / +-inf /
+first), quasi-static, plus two cases of the dynamic default, plus variants that reach the other branches: external injections of 1e12 / 1e20 / +-inf /
 NaN with per-node sigma, per-member resets (members at different steps) with per-batch sigma,
 attention disabled, the literal paper softmax with a GFL output lag and PCC losses, the replay
 and covert attacks, the LSTM with a float64 cell, no scripted attack (external injections only,
-as for a learned attacker), and batches of 25 and 50 (the power flow's BLAS path, the LSTM in
-more than one chunk; 25 steps, fingerprints only).
+as for a learned attacker), and batches of 25 and 50 (the LSTM in more than one chunk; 25
+steps, fingerprints only).
+
+Every case passes bit for bit (so far below the test's 1e-9) under each BLAS kernel this
+machine can run (``OPENBLAS_CORETYPE`` Haswell, Zen, Sandybridge, Nehalem, Prescott) and
+under numpy's baseline SIMD (``NPY_DISABLE_CPU_FEATURES=X86_V3``): no BLAS call and no numpy
+SIMD transcendental lies on the simulator's path (the LSTM's and the power flow's arithmetic
+are compiled, in a fixed order). Cases such as W-MSR or the median with the hold predictor
+amplify a change of 1e-12 in the inputs to O(1) within 150 steps (sorting and alarm
+thresholds), so the tolerance could not be loosened to absorb kernel differences: the
+arithmetic is made machine-independent instead.
 
 What is stored per case (float64 unless said): for every step k = 1..STEPS and every member a
 fingerprint of each field (x, s, ref, p_dg, scores, weights, used, predicted): the projection of
@@ -87,7 +96,12 @@ def _cases() -> dict[str, dict]:
         mode="islanded", protocol="rhpc", predictor="lstm", attack="none", variant="learned")
     cases["grid_connected-wmsr-hold-noattack"] = dict(
         mode="grid_connected", protocol="wmsr", predictor="hold", attack="none")
-    # big batches (fingerprints only): the power flow's BLAS path (B >= 24), the LSTM in chunks
+    # the dynamic (RMS) primary model, the scenarios' default physics, at its own c
+    cases["islanded-rhpc-lstm-dynamic"] = dict(
+        mode="islanded", protocol="rhpc", predictor="lstm", physics="dynamic")
+    cases["grid_connected-wmsr-hold-dynamic"] = dict(
+        mode="grid_connected", protocol="wmsr", predictor="hold", physics="dynamic")
+    # big batches (fingerprints only): the LSTM in more than one chunk
     cases["islanded-rhpc-hold-batch25"] = dict(
         mode="islanded", protocol="rhpc", predictor="hold", seeds=tuple(range(25)), steps=25,
         last=False)
@@ -102,9 +116,11 @@ CASES = _cases()
 
 def case_config(case: dict):
     """The case's scenario, pinned to what was recorded: quasi-static physics, 600 steps,
-    c = 0.3."""
-    cfg = load_config(case["mode"]).replace(physics="quasi_static", episode_steps=600)
-    cfg = cfg.replace(control=dataclasses.replace(cfg.control, c=0.3))
+    c = 0.3; or (``physics="dynamic"``) the packaged scenario's dynamic model and c."""
+    cfg = load_config(case["mode"]).replace(episode_steps=600)
+    if case.get("physics", "quasi_static") == "quasi_static":
+        cfg = cfg.replace(physics="quasi_static",
+                          control=dataclasses.replace(cfg.control, c=0.3))
     control = dataclasses.replace(cfg.control, protocol=case["protocol"])
     comm = cfg.comm
     variant = case.get("variant")
