@@ -1,27 +1,6 @@
-"""Policy building blocks for Stable-Baselines3 models of the agents.
+"""Re-export of :mod:`rhpc_env.policies.features`. Models saved before the move pickled their
+features extractor as ``agents.policies.ConstantFeatures``; this name keeps them loading."""
 
-* :class:`ConstantFeatures`: a features extractor that ignores the observation, so that the
-  policy on top of it learns one constant action (a state-independent sigma for the defender,
-  ``train/defender.py --policy constant``) while the model keeps the env's observation space
-  and loads and evaluates like any other.
-"""
-
-from __future__ import annotations
-
-import gymnasium as gym
-import torch
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
-
-
-class ConstantFeatures(BaseFeaturesExtractor):
-    """One feature, always 1: the policy and value heads see nothing of the observation."""
-
-    def __init__(self, observation_space: gym.Space) -> None:
-        super().__init__(observation_space, features_dim=1)
-
-    def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        return torch.ones(observations.shape[0], 1, dtype=observations.dtype,
-                          device=observations.device)
-
+from rhpc_env.policies.features import ConstantFeatures
 
 __all__ = ["ConstantFeatures"]

@@ -2,7 +2,7 @@
 
 :func:`evaluate` runs one (defender, attacker) pair on a batch of seeds with the batched core
 (:class:`rhpc_env.envs.core.RHPCCore`, both roles external, the attack-free twin on), so that
-every attacker — none, a scripted attack (:class:`agents.scripted.ScriptedAttackPolicy`) or a
+every attacker — none, a scripted attack (:class:`rhpc_env.policies.ScriptedAttackPolicy`) or a
 trained model — is scored by the same damage and the same detectors, and every defender —
 the paper's fixed sigma, an RL-tuned sigma, or another protocol — by the same reward.
 
@@ -36,6 +36,8 @@ import numpy as np
 from rhpc_env.atomic import atomic_write_json
 from rhpc_env.config import ScenarioConfig, load_config
 from rhpc_env.envs.core import EnvOptions, RHPCCore
+from rhpc_env.policies import NoAttack, ReferenceDefender, ScriptedAttackPolicy, load_sb3_policy
+from rhpc_env.policies.loader import normalizer_path
 
 # name -> changes to the scenario's control section (protocol, attention on/off)
 DEFENDERS: dict[str, dict[str, Any]] = {
@@ -80,8 +82,6 @@ def defender_config(mode: str | ScenarioConfig, defender: str) -> ScenarioConfig
 
 def _policy(core: RHPCCore, role: str, name: str, model: str | None) -> Policy:
     """The policy of a role: reference / none / scripted / trained SB3 model."""
-    from agents import NoAttack, ReferenceDefender, ScriptedAttackPolicy, load_sb3_policy
-
     if model is not None:
         policy = load_sb3_policy(model, deterministic=True)
         check_model_fits(policy, core, role, model)
@@ -105,11 +105,13 @@ def options_path(model_path: str | Path) -> Path:
 
 
 def save_options(model_path: str | Path, options: EnvOptions, role: str | None = None) -> None:
-    """Record the env options a model was trained with (its observation and action spaces)
-    and, when given, the role it plays."""
+    """Record the env options a model was trained with (its observation and action spaces),
+    when given, the role it plays, and whether its observation statistics
+    (:func:`rhpc_env.policies.loader.normalizer_path`) lie beside it: save those first."""
     record = dataclasses.asdict(options)
     if role is not None:
         record["role"] = role
+    record["obs_norm"] = normalizer_path(model_path).is_file()
     atomic_write_json(options_path(model_path), record)
 
 
@@ -117,6 +119,16 @@ def saved_options(model_path: str | Path) -> dict[str, Any]:
     """The recorded env options of a model ({} when it has none)."""
     path = options_path(model_path)
     return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def model_sidecars(model_path: str | Path) -> list[Path]:
+    """The files beside a trained model's zip that it needs: its env options
+    (:func:`options_path`) and, where they record it, its observation statistics (models
+    saved before that record cannot tell and are not asked for them)."""
+    sidecars = [options_path(model_path)]
+    if saved_options(model_path).get("obs_norm", False):
+        sidecars.append(normalizer_path(model_path))
+    return sidecars
 
 
 def _describe(role: str | None, options: dict[str, Any]) -> str:
@@ -159,6 +171,32 @@ def model_options(options: EnvOptions, *model_paths: str | None) -> EnvOptions:
     return dataclasses.replace(options, **changes)
 
 
+def matchup_core(
+    matchup: Matchup,
+    num_envs: int,
+    options: EnvOptions | None = None,
+    episode_steps: int | None = None,
+) -> RHPCCore:
+    """The batched core :func:`evaluate` runs ``matchup`` on: both roles external, the twin on,
+    each model's recorded env options for its role; a ConfigError for an attacker that would
+    never act (``fdi.start_s`` past the episode's last step)."""
+    cfg = defender_config(matchup.mode, matchup.defender)
+    if episode_steps is not None:
+        cfg = cfg.replace(episode_steps=int(episode_steps))
+    opts = model_options(options or EnvOptions(), matchup.attacker_model, matchup.defender_model)
+    opts = dataclasses.replace(opts, twin=True)
+    # the attacker slot plays every attacker, "none" included: only a real one needs a step
+    return RHPCCore(cfg, num_envs, learners=("attacker", "defender"), options=opts,
+                    attack_window=matchup.attacker != "none")
+
+
+def matchup_policies(core: RHPCCore, matchup: Matchup) -> tuple[Policy, Policy]:
+    """(attacker, defender) of ``matchup`` on ``core``, each trained model loaded and checked
+    to fit its role's spaces (:func:`check_model_fits`)."""
+    return (_policy(core, "attacker", matchup.attacker, matchup.attacker_model),
+            _policy(core, "defender", matchup.defender, matchup.defender_model))
+
+
 def evaluate(
     matchup: Matchup,
     seeds: Sequence[int],
@@ -170,16 +208,8 @@ def evaluate(
     A trained model's recorded env options (:func:`save_options`) override ``options`` for its
     role, so that it sees the observations and acts in the action space it was trained on.
     """
-    cfg = defender_config(matchup.mode, matchup.defender)
-    if episode_steps is not None:
-        cfg = cfg.replace(episode_steps=int(episode_steps))
-    opts = model_options(options or EnvOptions(), matchup.attacker_model, matchup.defender_model)
-    opts = dataclasses.replace(opts, twin=True)
-    # the attacker slot plays every attacker, "none" included: only a real one needs a step
-    core = RHPCCore(cfg, len(seeds), learners=("attacker", "defender"), options=opts,
-                    attack_window=matchup.attacker != "none")
-    attacker = _policy(core, "attacker", matchup.attacker, matchup.attacker_model)
-    defender = _policy(core, "defender", matchup.defender, matchup.defender_model)
+    core = matchup_core(matchup, len(seeds), options, episode_steps)
+    attacker, defender = matchup_policies(core, matchup)
     for policy in (attacker, defender):
         if hasattr(policy, "reset"):
             policy.reset()

@@ -412,7 +412,7 @@ def atomic_save_normalization(venv: Any, model_path: Path) -> None:
     :func:`agents.load_sb3_policy`), both beside ``model_path``, atomically."""
     import numpy as np
 
-    from agents.loader import ObsNormalizer, normalizer_path
+    from rhpc_env.policies.loader import ObsNormalizer, normalizer_path
 
     atomic_save(vecnormalize_path(model_path), venv.save)
     arrays = ObsNormalizer.from_vec_normalize(venv).to_arrays()
@@ -504,7 +504,7 @@ class AtomicCheckpoint(BaseCallback):
             self.save()
 
     def save(self) -> Path:
-        from agents.loader import normalizer_path
+        from rhpc_env.policies.loader import normalizer_path
 
         steps = self.model.num_timesteps
         path = self.folder / f"ckpt_{steps:09d}.zip"

@@ -1,14 +1,26 @@
 """Policies over the action spaces: scripted attacks, the reference defender, the SB3 loader;
-SB3 PPO on RHPC-Islanded-v0."""
+SB3 PPO on RHPC-Islanded-v0; the library never imports the top-level ``agents`` package, whose
+names re-export :mod:`rhpc_env.policies`."""
 
+import ast
+import base64
 import dataclasses
+import importlib
+import json
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3 import PPO, SAC
 
+import agents
+import agents.policies
 import rhpc_env
+import rhpc_env.policies
 from agents import (
     NoAttack,
     ReferenceDefender,
@@ -21,6 +33,7 @@ from agents._util import core_of
 from rhpc_env.config import load_config
 from rhpc_env.control.predictor import DEFAULT_WEIGHTS
 from rhpc_env.cyber.attacks import list_attacks
+from rhpc_env.policies.features import ConstantFeatures
 
 PRED = "lstm" if DEFAULT_WEIGHTS.is_file() else "hold"  # see tests/test_envs.py
 STEPS = 60
@@ -146,3 +159,81 @@ def test_loader_detects_off_policy_algorithms(tmp_path):
     assert env.action_space.contains(policy(obs))
     with pytest.raises(FileNotFoundError):
         load_sb3_policy(tmp_path / "missing.zip")
+
+
+# --------------------------------------------------------------------------------------------
+# The library never imports the top-level ``agents`` package (it re-exports rhpc_env.policies)
+
+LIBRARY = Path(rhpc_env.__file__).parent
+FAKE_AGENTS = 'raise ImportError("a user\'s own agents package, not the project\'s")\n'
+BESIDE_FAKE_AGENTS = """
+import json, sys
+from types import SimpleNamespace
+
+import numpy as np
+
+import rhpc_env, rhpc_env.evaluation, rhpc_env.policies.features, rhpc_env.training
+from rhpc_env.evaluation import Matchup, evaluate
+
+out = evaluate(Matchup("islanded", "rhpc", "bias"), [0, 1], episode_steps=205)
+stats = SimpleNamespace(obs_rms=SimpleNamespace(mean=np.zeros(2), var=np.ones(2)), clip_obs=10.0,
+                        epsilon=1e-8, save=lambda path: open(path, "wb").close())
+rhpc_env.training.atomic_save_normalization(stats, rhpc_env.training.Path("m.zip"))
+print(json.dumps({"damage": out["damage"].tolist(), "agents": "agents" in sys.modules}))
+"""
+
+
+def imported_modules(path: Path) -> set[str]:
+    """Every module an ``import`` or absolute ``from ... import`` in ``path`` names, in
+    functions included."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module)
+    return names
+
+
+def test_no_library_module_imports_agents():
+    offenders = {str(p.relative_to(LIBRARY)): sorted(m for m in imported_modules(p)
+                                                     if m.split(".")[0] == "agents")
+                 for p in LIBRARY.rglob("*.py")}
+    assert {p: m for p, m in offenders.items() if m} == {}
+
+
+def test_evaluate_runs_beside_a_users_own_agents_package(tmp_path):
+    (tmp_path / "agents").mkdir()
+    (tmp_path / "agents" / "__init__.py").write_text(FAKE_AGENTS)
+    proc = subprocess.run([sys.executable, "-c", BESIDE_FAKE_AGENTS], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert not result["agents"] and len(result["damage"]) == 2
+    assert all(np.isfinite(result["damage"]))
+    assert (tmp_path / "m.obs_norm.npz").is_file()
+
+
+@pytest.mark.parametrize("module", ["loader", "reference", "scripted", "features", "_util"])
+def test_agents_names_are_the_library_objects(module):
+    ours = importlib.import_module(f"rhpc_env.policies.{module}")
+    theirs = importlib.import_module(f"agents.{'policies' if module == 'features' else module}")
+    assert ours.__all__ and all(getattr(theirs, n) is getattr(ours, n) for n in ours.__all__)
+    assert all(getattr(agents, n) is getattr(rhpc_env.policies, n) for n in agents.__all__)
+
+
+def test_model_pickled_with_agents_policies_constant_features_still_loads(tmp_path):
+    """A model saved before the move names ``agents.policies.ConstantFeatures``."""
+    env = gym.make("RHPC-Islanded-Defender-v0", predictor=PRED, episode_steps=20)
+    path = tmp_path / "constant.zip"
+    ConstantFeatures.__module__ = "agents.policies"  # as cloudpickle saw it before the move
+    try:
+        PPO("MlpPolicy", env, n_steps=8, batch_size=8, device="cpu",
+            policy_kwargs={"features_extractor_class": ConstantFeatures}).save(path)
+    finally:
+        ConstantFeatures.__module__ = "rhpc_env.policies.features"
+    with zipfile.ZipFile(path) as zf:
+        kwargs = json.loads(zf.read("data"))["policy_kwargs"][":serialized:"]
+    assert b"agents.policies" in base64.b64decode(kwargs)
+    model = PPO.load(path, device="cpu")
+    assert type(model.policy.features_extractor) is ConstantFeatures

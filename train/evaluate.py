@@ -14,19 +14,31 @@ bootstrap 95 % interval of the mean (``rhpc_env.evaluation.bootstrap_ci``) and i
 ``--exploit`` (an ``exploit.json`` of ``train/exploit.py``) adds an exploitability column to its
 mode's table: the damage of a best-response attacker trained against each defender it covers
 (matched by label: ``rhpc``, ``wmsr``, ..., ``rhpc-tuned:<label>``). Writes ``matrix.md``,
-``matrix.csv`` and ``matrix.png`` (a heatmap of the defender's mean episodic reward) under
-``--out``, atomically.
+``matrix.csv``, ``matrix.json`` and ``matrix.png`` (a heatmap of the defender's mean episodic
+reward) under ``--out``, atomically.
+
+Partial results are kept: after every cell the rows so far are written to ``matrix.csv`` and
+``matrix.json`` (which also records each cell's settings: the seeds, ``--episode-steps``, the env
+options and a SHA-256 of its model files), so a cell that fails or an interrupted run loses
+nothing computed before it. Run the same command again with the same ``--out`` and every cell
+that ``matrix.json`` holds with the same settings is kept, not run again (delete it to recompute
+them, e.g. after changing the code); ``matrix.md`` and ``matrix.png`` follow when every cell is
+done.
 
 A model is an SB3 ``.zip``, a run folder of ``train/adversary.py`` or ``train/defender.py`` (its
 ``model.zip``, ``attacker.zip`` or ``defender.zip``) or the root of run folders (the run its
-``latest.json`` names). Every argument is checked (:func:`validate`, :func:`resolve_models`)
-before the first cell runs.
+``latest.json`` names). Before the first cell runs, every argument (:func:`validate`), the
+attack start against ``--episode-steps`` (:func:`check_attack_start`), every model
+(:func:`check_model`: SB3 loads it without an env, its sidecar files are there, it plays the role
+of the flag it was given in and fits that role's spaces in every mode) and ``--out`` (writable)
+are checked; a refusal is an ``evaluate.py: error:`` line naming the flag, exit status 2.
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import io
 import json
 import sys
@@ -44,20 +56,31 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # run as a script from a checkout
     sys.path.insert(0, str(ROOT))
 
+from rhpc_env.atomic import (  # noqa: E402
+    NotWritableError,
+    atomic_write_bytes,
+    atomic_write_json,
+    check_writable_folder,
+)
 from rhpc_env.config import ConfigError  # noqa: E402
 from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
+from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.evaluation import (  # noqa: E402
     DEFENDERS,
     Matchup,
+    check_model_fits,
     evaluate,
+    matchup_core,
+    model_sidecars,
+    options_path,
     saved_options,
     summarise,
 )
+from rhpc_env.policies.loader import load_sb3_policy, normalizer_path  # noqa: E402
 from rhpc_env.training import (  # noqa: E402
     SEED,
     Range,
     RunError,
-    atomic_write_bytes,
     check_choices,
     check_ranges,
     fail,
@@ -159,6 +182,30 @@ def _number(value: object) -> float:
     return float(value)
 
 
+def env_options(args: Args) -> EnvOptions:
+    """The env options every cell shares (a model's recorded ones override its role's)."""
+    return make_env_options(phi_max=args.phi_max, injection_form=args.injection_form)
+
+
+def check_attack_start(args: Args) -> None:
+    """A :class:`ConfigError` naming ``--episode-steps`` and ``fdi.start_s`` when an episode
+    ends before the attack of an attacked cell (any attacker but ``none``) starts."""
+    attacked = [a for a in args.attackers if a != "none"]
+    attacked += [f"learned:{k}" for k in args.attacker_models]
+    if not attacked:
+        return
+    for mode in args.modes:
+        core = matchup_core(Matchup(mode, "rhpc", "none"), 1, env_options(args),
+                            args.episode_steps)
+        if core.first_attack_step >= core.T:
+            raise ConfigError(
+                f"--episode-steps {args.episode_steps} ends before the attack starts in the "
+                f"{mode} mode (fdi.start_s = {core.start_s:g} s, step {core.first_attack_step}"
+                f"): the attackers {attacked} would never act; use --episode-steps > "
+                f"{core.first_attack_step} or --attackers '[\"none\"]' and no "
+                "--attacker-models")
+
+
 def resolve_models(args: Args) -> Args:
     """``args`` with every model given as a path to its ``.zip`` (a run folder or a root of run
     folders resolved); a :class:`ConfigError` for a missing model or one of the other role."""
@@ -183,6 +230,38 @@ def resolve_models(args: Args) -> Args:
     return dataclasses.replace(args, **resolved)
 
 
+def check_model(name: str, label: str, path: str, args: Args) -> None:
+    """A :class:`ConfigError` unless the model ``label`` of ``--<name>`` can play its role in
+    every mode: SB3 loads it without an env, its sidecar files (``model_sidecars``) lie beside
+    it, and it plays that role (its recorded one) in spaces of the size the cells give it."""
+    role = name.split("_")[0]
+    where = f"{flag(name)}: {label!r}"
+    try:
+        policy = load_sb3_policy(path)
+    except Exception as err:  # what zipfile, SB3 or torch raise for a file that is no model
+        raise ConfigError(f"{where}: {path} is not an SB3 model that loads "
+                          f"({type(err).__name__}: {err})") from None
+    missing = [p.name for p in model_sidecars(path) if not p.is_file()]
+    if missing:
+        raise ConfigError(f"{where}: {path} has no {' or '.join(missing)} beside it (its env "
+                          "options and observation statistics, which the training scripts "
+                          "write with the model: copy them along)")
+    for mode in args.modes:
+        matchup = Matchup(mode, "rhpc", "none", **{f"{role}_model": path})
+        core = matchup_core(matchup, 1, env_options(args), args.episode_steps)
+        try:
+            check_model_fits(policy, core, role, path)
+        except ValueError as err:
+            raise ConfigError(f"{where}: {err}") from None
+
+
+def check_models(args: Args) -> None:
+    """:func:`check_model` on every model of ``--attacker-models`` and ``--defender-models``."""
+    for name in MODEL_FILES:
+        for label, path in getattr(args, name).items():
+            check_model(name, label, path, args)
+
+
 def cells(args: Args) -> list[Matchup]:
     """Every (mode, defender, attacker) cell, learned models included."""
     out = []
@@ -205,19 +284,75 @@ def label(m: Matchup, args: Args) -> tuple[str, str]:
     return d, a
 
 
-def run_matrix(args: Args) -> list[dict]:
+def model_digest(path: str | None) -> str | None:
+    """SHA-256 of a model's zip and the sidecar files beside it (None without a model)."""
+    if path is None:
+        return None
+    digest = hashlib.sha256()
+    for file in (Path(path), options_path(path), normalizer_path(path)):
+        if file.is_file():
+            digest.update(file.name.encode() + b"\0" + file.read_bytes())
+    return digest.hexdigest()
+
+
+def cell_settings(m: Matchup, args: Args) -> dict:
+    """What a cell's numbers depend on besides the code: its seeds, the episode length, the
+    env options and its models' files."""
+    return {"seed_start": args.seed_start, "seeds": args.seeds,
+            "episode_steps": args.episode_steps, "phi_max": args.phi_max,
+            "injection_form": args.injection_form,
+            "defender_model": model_digest(m.defender_model),
+            "attacker_model": model_digest(m.attacker_model)}
+
+
+def kept_cells(path: Path) -> dict[tuple[str, str, str], dict]:
+    """(mode, defender, attacker) -> ``{"settings", "row"}`` of the cells an earlier run wrote
+    to ``matrix.json`` ({} when there is none or it does not read, which is said)."""
+    if not path.is_file():
+        return {}
+    try:
+        entries = json.loads(path.read_text())["cells"]
+        return {(e["row"]["mode"], e["row"]["defender"], e["row"]["attacker"]):
+                {"settings": e["settings"], "row": e["row"]} for e in entries}
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        print(f"{path} does not read ({type(err).__name__}: {err}): every cell runs",
+              flush=True)
+        return {}
+
+
+def write_partial(out: Path, done: list[dict], exploit: dict[str, dict]) -> None:
+    """The cells done so far to ``matrix.json`` (rows and settings) and ``matrix.csv``."""
+    rows = with_exploitability([e["row"] for e in done], exploit)
+    atomic_write_json(out / "matrix.json", {"cells": done})
+    atomic_write_bytes(out / "matrix.csv", to_csv(rows, exploit=bool(exploit)).encode())
+
+
+def run_matrix(args: Args, exploit: dict[str, dict]) -> list[dict]:
+    """Every cell's row, in :func:`cells` order, the rows so far written after each cell
+    (:func:`write_partial`); a cell that ``matrix.json`` holds with the same settings is kept
+    from it, not run again."""
+    out = Path(args.out)
     seeds = list(range(args.seed_start, args.seed_start + args.seeds))
-    opts = make_env_options(phi_max=args.phi_max, injection_form=args.injection_form)
-    rows = []
+    opts = env_options(args)
+    kept = kept_cells(out / "matrix.json")
+    done: list[dict] = []
     for m in cells(args):
         start = time.perf_counter()
-        s = summarise(evaluate(m, seeds, opts, episode_steps=args.episode_steps))
         d, a = label(m, args)
-        rows.append({"mode": m.mode, "defender": d, "attacker": a, **s})
-        print(f"{m.mode:15s} {d:22s} {a:18s} reward {s['defender_return_mean']:9.2f} "
-              f"damage {s['damage_mean']:.4f} alarms {s['alarm_rate_mean']:.4f} "
-              f"({time.perf_counter() - start:.1f} s)", flush=True)
-    return rows
+        settings = cell_settings(m, args)
+        old = kept.get((m.mode, d, a))
+        if old is not None and old["settings"] == settings:
+            row, took = old["row"], "kept from matrix.json"
+        else:
+            s = summarise(evaluate(m, seeds, opts, episode_steps=args.episode_steps))
+            row = {"mode": m.mode, "defender": d, "attacker": a, **s}
+            took = f"{time.perf_counter() - start:.1f} s"
+        done.append({"settings": settings, "row": row})
+        write_partial(out, done, exploit)
+        print(f"{m.mode:15s} {d:22s} {a:18s} reward {row['defender_return_mean']:9.2f} "
+              f"damage {row['damage_mean']:.4f} alarms {row['alarm_rate_mean']:.4f} "
+              f"({took})", flush=True)
+    return [e["row"] for e in done]
 
 
 def with_exploitability(rows: list[dict], exploit: dict[str, dict]) -> list[dict]:
@@ -326,17 +461,20 @@ def heatmap(rows: list[dict], args: Args) -> bytes:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(Args, "evaluate", argv, description=__doc__, validate=validate)
     try:
+        check_attack_start(args)
         args = resolve_models(args)
-    except ConfigError as err:
+        check_models(args)
+        check_writable_folder(Path(args.out), "--out")
+    except (ConfigError, NotWritableError) as err:
         fail(err)
     exploit = load_exploit(args)
     start = time.perf_counter()
-    rows = with_exploitability(run_matrix(args), exploit)
+    rows = with_exploitability(run_matrix(args, exploit), exploit)
     out = Path(args.out)
-    atomic_write_bytes(out / "matrix.csv", to_csv(rows, exploit=bool(exploit)).encode())
     atomic_write_bytes(out / "matrix.md", to_markdown(rows, args, exploit).encode())
     atomic_write_bytes(out / "matrix.png", heatmap(rows, args))
-    print(f"wrote {out}/matrix.md, matrix.csv, matrix.png in {time.perf_counter() - start:.0f} s")
+    print(f"wrote {out}/matrix.md, matrix.csv, matrix.json, matrix.png in "
+          f"{time.perf_counter() - start:.0f} s")
     return 0
 
 
