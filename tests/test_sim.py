@@ -44,8 +44,22 @@ def test_same_seed_same_trajectory(attacked_params):
 def test_member_alone_equals_member_in_batch(attacked_params):
     alone, _ = rollout(attacked_params, [11])
     batch, _ = rollout(attacked_params, [5, 11, 7])
-    # equal up to the power flow's tolerance (a batch iterates until its slowest row converges)
-    np.testing.assert_allclose(batch[1], alone[0], atol=1e-8)
+    # bit for bit: every row's arithmetic is its own (power flow, LSTM, dynamics)
+    np.testing.assert_array_equal(batch[1], alone[0])
+
+
+@pytest.mark.parametrize("mode", ["grid_connected", "islanded"])
+def test_dynamic_lstm_member_alone_equals_member_in_batch(mode):
+    """The default physics (RMS dynamics) and predictor (the LSTM) too, in a batch that runs
+    the LSTM over more than one chunk of links: a seed's trajectory is the same bits alone and
+    as the 71st of 80 members (1,440 links: two chunks)."""
+    cfg = load_config(mode).replace(episode_steps=200)
+    cfg = dataclasses.replace(cfg, fdi=dataclasses.replace(cfg.fdi, attack="exponential",
+                                                           start_s=0.5))
+    params = sim.make_params(cfg, predictor="lstm")
+    alone, _ = rollout(params, [70], steps=120)
+    batch, _ = rollout(params, list(range(80)), steps=120)
+    np.testing.assert_array_equal(batch[70], alone[0])
 
 
 def test_reset_members_restarts_only_those_rows(attacked_params):
@@ -68,7 +82,7 @@ def test_reset_members_restarts_only_those_rows(attacked_params):
         state, _ = sim.step(params, state)
         restarted.append(state.x[1])
     alone, _ = rollout(params, [9])
-    np.testing.assert_allclose(np.stack(restarted), alone[0], atol=1e-8)
+    np.testing.assert_array_equal(np.stack(restarted), alone[0])
 
 
 def test_power_balance_and_x_definition_every_step():
