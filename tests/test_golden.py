@@ -7,6 +7,13 @@
   it was before its compiled kernels, whole-batch numpy): observations, rewards and reward
   terms agree to 1e-9 and the episode ends exactly, so that an optimisation of the env layer
   changes nothing. (They agreed bit for bit when the kernels came.)
+
+The tolerance, 1e-9, is not there for other machines: the measured spread across machines is
+zero. Every case passes bit for bit under each OpenBLAS kernel a CPU can run
+(``OPENBLAS_CORETYPE``), numpy's baseline SIMD and numba code for a generic x86-64, which
+``.ci/run`` checks; nothing on the simulator's path calls BLAS or numpy's SIMD transcendental
+or complex functions. A tolerance could not have absorbed them: the hold-predictor cases of
+W-MSR and the median turn a change of 1e-12 into O(1) within 150 steps.
 """
 
 import importlib.util
