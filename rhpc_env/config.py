@@ -165,9 +165,11 @@ class ControlConfig:
 
     ``protocol``: ``rhpc`` (projection + activation, eqs. ctrl_gfl/ctrl_gfm), ``traditional``
     (no projection, no activation: GFL setpoints integrate the consensus error and wind up),
-    ``wmsr`` (W-MSR with ``wmsr_f`` values trimmed above and below) and ``median``, the last two
-    with RHPC's projection and activation. ``c`` is the step size (default 0.05: the consensus
-    settles to 2 % in 0.9 s, several times the primary layer's 0.2 s; train/timescales.py),
+    ``wmsr`` (W-MSR with ``wmsr_f`` values trimmed above and below; an F that the graph cannot
+    carry is an error or a warning, :func:`rhpc_env.cyber.graph.check_wmsr`) and ``median``,
+    the last two with RHPC's projection and activation. ``c`` is the step size (default 0.05:
+    the consensus settles to 2 % in 0.9 s, several times the primary layer's 0.2 s;
+    train/timescales.py),
     ``pinning_gain`` the b_i of the pinned GFMs (``pinned``: DG names, default every GFM).
     ``boundary_tol`` is the activation's tolerance for "on the boundary of X_j". ``predictor``
     fills lost packets. ``gfl_lag_s`` is an optional first-order lag of the GFL output (0: output
@@ -551,7 +553,7 @@ def validate(cfg: ScenarioConfig) -> None:
     _validate_control(cfg)
     _validate_physics(cfg)
     _validate_cyber(cfg)
-    build_graph(cfg)  # Assumption 2: a ConfigError naming the unreachable DG
+    build_graph(cfg)  # Assumption 2, one component, W-MSR's F (rhpc_env.cyber.graph)
 
 
 def _validate_control(cfg: ScenarioConfig) -> None:

@@ -187,6 +187,18 @@ def test_graph_violating_assumption2_fails_at_load(raw):
     expect_error(raw, edit, "comm.edges", "DG5", "Assumption 2")
 
 
+def test_graph_in_two_parts_fails_at_load(raw):
+    def edit(d):  # {DG1, DG2} and {DG3, DG4, DG5}: each has a pinned GFM, so Assumption 2 holds
+        d["comm"] = {"edges": [["DG1", "DG2"], ["DG3", "DG4"], ["DG4", "DG5"]]}
+    expect_error(raw, edit, "comm.edges", "falls into 2 parts", "['DG1', 'DG2']")
+
+
+def test_wmsr_f_above_the_in_degrees_fails_at_load(raw):
+    def edit(d):
+        d["control"].update(protocol="wmsr", wmsr_f=4)
+    expect_error(raw, edit, "control.wmsr_f = 4", "DG1 (4)", "Allowed range is [0, 2]")
+
+
 def test_gfl_x_values(raw):
     expect_error(raw, lambda d: d.setdefault("control", {}).update(gfl_x="output"),
                  "control.gfl_x", "commanded")

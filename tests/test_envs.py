@@ -89,7 +89,10 @@ def test_gymnasium_and_sb3_check_env(env_id):
 def test_registration():
     for env_id, (config, view) in GYM_IDS.items():
         spec = gym.spec(env_id)
-        assert spec.max_episode_steps == 1000 == load_config(config).episode_steps
+        assert spec.max_episode_steps is None  # the one time limit is the env's episode_steps
+        made = gym.make(env_id, predictor=PRED)
+        assert made.spec.max_episode_steps == 1000 == load_config(config).episode_steps
+        assert gym.make(made.spec).spec.max_episode_steps == 1000  # a re-make agrees
         assert spec.vector_entry_point is not None
         assert spec.kwargs["config"] == config
         assert view.lower() in spec.entry_point.lower()

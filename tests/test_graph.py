@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -87,3 +88,57 @@ def test_disconnected_graph_is_0_robust_and_ring_is_1_robust():
         ring[i, (i + 1) % 5] = ring[(i + 1) % 5, i] = True
     # S1 = {0, 1}, S2 = {2, 3, 4}: every node has at most one neighbour outside its set
     assert r_robustness(ring) == 1
+
+
+# Issue 18: a graph in two parts (each pinned to SCADA: Assumption 2 holds in each) and a W-MSR
+# F larger than the in-degrees were accepted without a word.
+
+TWO_PARTS = (("DG1", "DG2"), ("DG3", "DG4"), ("DG4", "DG5"))
+
+
+def with_wmsr(cfg, f, protocol="wmsr"):
+    return cfg.replace(control=dataclasses.replace(cfg.control, protocol=protocol, wmsr_f=f))
+
+
+def test_graph_in_two_parts_pinned_by_scada_is_an_error():
+    from rhpc_env.cyber.graph import components
+    from rhpc_env.envs.core import RHPCCore
+
+    cfg = load_config("islanded")
+    bad = dataclasses.replace(cfg, comm=dataclasses.replace(cfg.comm, edges=TWO_PARTS))
+    g = build_graph(bad, check=False)
+    check_assumption2(g.adj, g.is_gfm, g.pinned, g.names)  # holds in each part
+    assert components(g.adj) == [(0, 1), (2, 3, 4)]
+    message = (r"comm\.edges: the communication graph falls into 2 parts, \['DG1', 'DG2'\] and "
+               r"\['DG3', 'DG4', 'DG5'\]")
+    with pytest.raises(ConfigError, match=message):
+        build_graph(bad)
+    with pytest.raises(ConfigError, match=message):  # at load (replace validates)
+        with_comm(cfg, edges=TWO_PARTS)
+    with pytest.raises(ConfigError, match=message):  # an unvalidated config given to an env
+        RHPCCore(bad, 1)
+    # one directed link joins the parts (directions are ignored for connectivity)
+    build_graph(with_comm(cfg, edges=TWO_PARTS + (("DG2", "DG3"),)))
+
+
+def test_wmsr_f_that_the_in_degrees_cannot_carry_is_an_error():
+    cfg = load_config("islanded")  # in-degrees DG1 4, DG2 3, DG3 4, DG4 4, DG5 3; 3-robust
+    with pytest.raises(ConfigError, match=r"control\.wmsr_f = 3: W-MSR drops up to F = 3 .* "
+                                          r"DG2 \(3\), DG5 \(3\)\. Allowed range is \[0, 2\]"):
+        with_wmsr(cfg, 3)
+    with_wmsr(cfg, 3, protocol="rhpc")  # F is W-MSR's only
+
+
+def test_wmsr_f_that_weakens_the_guarantee_is_a_warning():
+    cfg = load_config("islanded")
+    with pytest.warns(UserWarning) as caught:
+        with_wmsr(cfg, 2)
+    messages = [str(w.message) for w in caught]
+    assert any("fewer than 2F + 1 = 5 in-neighbours" in m and "DG1 (4), DG2 (3)" in m
+               for m in messages), messages
+    assert any("the communication graph is 3-robust, not (2F + 1) = 5-robust" in m
+               for m in messages), messages
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with_wmsr(cfg, 1)  # the packaged graph is 3-robust: F = 1 keeps the guarantee
+        with_wmsr(cfg, 0)

@@ -37,6 +37,7 @@ import dataclasses
 import difflib
 import functools
 import math
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,10 +46,12 @@ from typing import Any, Literal
 import numpy as np
 from gymnasium import logger, spaces
 from gymnasium.utils import seeding
+from numba.core import event
 
 from rhpc_env import sim
 from rhpc_env.config import MAX_EPISODE_STEPS, ScenarioConfig, load_config
 from rhpc_env.control import attention as att
+from rhpc_env.cyber.attacks import list_attacks
 from rhpc_env.envs import kernels
 from rhpc_env.envs.suite import NONE, AttackSuite, resolve_attack_names
 from rhpc_env.errors import ConfigError
@@ -89,9 +92,150 @@ REMOVED_OPTIONS = {"rate_form": "pass injection_form='rate' (rate_form=True) or 
 """Env options that no longer exist, with what to pass instead."""
 
 
+OPTION_LIMIT = 1e6
+"""Upper end of the float options' ranges but ``phi_max``'s (``sigma_max``, the reward costs,
+``freq_scale_hz``): far above any useful value, and low enough that nothing derived from them
+overflows inside ``step``."""
+OPTION_FLOOR = 1e-6
+"""Lower end of the positive float options' ranges (``phi_max``, ``sigma_max``,
+``freq_scale_hz``), whose reciprocals the step uses."""
+
+
+@dataclass(frozen=True)
+class Rule:
+    """What a scalar env option accepts: a ``kind`` of value in [low, high] (None: unbounded),
+    or None where ``optional``.
+
+    Kinds: "bool" (``bool`` or ``numpy.bool_``), "int" (``int`` or a numpy integer; neither a
+    bool nor a float, not even an integral one such as 300.0, as the scenario loader), "float"
+    (any real number but a bool, finite, in [low, high]) and "choice" (one of ``choices``).
+    """
+
+    kind: Literal["bool", "int", "float", "choice"]
+    low: float | None = None
+    high: float | None = None
+    choices: tuple[str, ...] = ()
+    optional: bool = False
+
+    def describe(self) -> str:
+        """The allowed values in words, e.g. "an integer in [1, 1000000] or None"."""
+        if self.kind == "choice":
+            items = (["None"] if self.optional else []) + [repr(c) for c in self.choices]
+            return "one of " + ", ".join(items[:-1]) + " or " + items[-1]
+
+        def number(x: float) -> str:
+            return str(int(x)) if self.kind == "int" else f"{x:g}"
+
+        text = {"bool": "a bool (True or False)", "int": "an integer",
+                "float": "a finite number"}[self.kind]
+        if self.kind == "float" and self.low > 0:
+            text += " > 0,"
+        if self.high is not None:
+            text += f" in [{number(self.low)}, {number(self.high)}]"
+        elif self.low is not None:
+            text += f" >= {number(self.low)}"
+        return text + (" or None" if self.optional else "")
+
+
+def check_option(name: str, value: Any, rule: Rule) -> Any:
+    """``value`` as a plain Python bool, int, float or str if ``rule`` allows it (numpy scalars
+    are converted); else a TypeError (a value of the wrong type) or a ValueError (out of the
+    range, or not one of the choices), its message naming the option and what it allows."""
+    if value is None and rule.optional:
+        return None
+    message = f"{name} must be {rule.describe()}, got {type(value).__name__} {value!r}"
+    if rule.kind == "choice":
+        if not isinstance(value, str):
+            raise TypeError(message)
+        if value not in rule.choices:
+            raise ValueError(message)
+        return str(value)
+    is_bool = isinstance(value, (bool, np.bool_))
+    if rule.kind == "bool":
+        if not is_bool:
+            raise TypeError(message)
+        return bool(value)
+    types = (int, np.integer) if rule.kind == "int" else (int, float, np.integer, np.floating)
+    if is_bool or not isinstance(value, types):
+        raise TypeError(message)
+    # "not >=" and "not <=" also refuse NaN; every float rule has both bounds, so +-inf too
+    if (rule.low is not None and not value >= rule.low) or (
+            rule.high is not None and not value <= rule.high):
+        raise ValueError(message)
+    return int(value) if rule.kind == "int" else float(value)
+
+
+OPTION_RULES: dict[str, Rule] = {
+    "predictor": Rule("choice", choices=("hold", "lstm"), optional=True),
+    "per_node": Rule("int", 0, optional=True),
+    "episode_steps": Rule("int", 1, MAX_EPISODE_STEPS, optional=True),
+    "phi_max": Rule("float", OPTION_FLOOR, PHI_CAP),  # the cap on the injection itself
+    "injection_form": Rule("choice", choices=tuple(INJECTION_FORMS)),
+    "knowledge": Rule("choice", choices=("links", "full")),
+    "sigma_max": Rule("float", OPTION_FLOOR, OPTION_LIMIT),
+    "sigma_per_node": Rule("bool"),
+    "lambda_alarm": Rule("float", 0.0, OPTION_LIMIT),
+    "energy_cost": Rule("float", 0.0, OPTION_LIMIT),
+    "false_alarm_cost": Rule("float", 0.0, OPTION_LIMIT),
+    "freq_scale_hz": Rule("float", OPTION_FLOOR, OPTION_LIMIT),
+    "twin": Rule("bool", optional=True),
+    "blas_threads": Rule("int", 1, 1024, optional=True),
+}
+"""The scalar env options' rules (``attacks`` and ``compromised_links`` have their own checks:
+:func:`check_attacks`, :func:`check_links`)."""
+
+
+def check_attacks(value: Any) -> str | tuple[str, ...] | None:
+    """The ``attacks`` option: None, ``"suite"``, or one attack or a non-empty list of attacks,
+    each ``"none"``, a packaged name (:func:`rhpc_env.cyber.attacks.list_attacks`) or the path of
+    an existing YAML file; else a TypeError or ValueError naming the option and the names."""
+    if value is None or (isinstance(value, str) and value == "suite"):
+        return value
+    names = (value,) if isinstance(value, str) else value
+    packaged = list_attacks()
+    allowed = (f"None, 'suite', 'none', a packaged attack {packaged}, a YAML file, or a "
+               "non-empty list of these (without 'suite')")
+    if not isinstance(names, (list, tuple)) or not names or not all(
+            isinstance(n, str) for n in names):
+        raise TypeError(f"attacks must be {allowed}; got {type(value).__name__} {value!r}")
+    for name in names:
+        if Path(name).suffix in (".yaml", ".yml"):
+            if not Path(name).is_file():
+                raise ValueError(f"attacks names the file {name!r}, which does not exist")
+        elif name != NONE and name not in packaged:
+            raise ValueError(f"attacks must be {allowed}; got the unknown attack {name!r}")
+    return str(value) if isinstance(value, str) else tuple(str(n) for n in names)
+
+
+def check_links(value: Any) -> Any:
+    """The ``compromised_links`` option: ``"config"``, None, or a list of (sender, receiver)
+    pairs of two different DG names, returned as a tuple of tuples (the names are checked
+    against the scenario by :func:`resolve_config`); else a TypeError or ValueError."""
+    if value is None or (isinstance(value, str) and value == _USE_CONFIG):
+        return value
+    message = (f"compromised_links must be 'config', None or a list of (sender, receiver) "
+               f"pairs of DG names, got {type(value).__name__} {value!r}")
+    if not isinstance(value, (list, tuple, np.ndarray)):
+        raise TypeError(message)
+    pairs = []
+    for pair in value:
+        if not (isinstance(pair, (list, tuple, np.ndarray)) and len(pair) == 2
+                and all(isinstance(end, str) for end in pair)):
+            raise TypeError(message)
+        if pair[0] == pair[1]:
+            raise ValueError(f"compromised_links: ({pair[0]!r}, {pair[1]!r}) is no link; a "
+                             "sender and a different receiver are needed")
+        pairs.append((str(pair[0]), str(pair[1])))
+    return tuple(pairs)
+
+
 @dataclass(frozen=True)
 class EnvOptions:
-    """Keyword options shared by every front end (see the ParallelEnv docstring, "Arguments")."""
+    """Keyword options shared by every front end (see the ParallelEnv docstring, "Arguments").
+
+    Checked at construction (:data:`OPTION_RULES`, :func:`check_attacks`, :func:`check_links`):
+    a value of the wrong type is a TypeError, one out of its range a ValueError, each naming
+    the option and what it allows; numpy scalars are stored as Python ones."""
 
     predictor: str | None = None
     attacks: str | tuple[str, ...] | None = None
@@ -129,55 +273,38 @@ class EnvOptions:
         return cls(**kwargs)
 
     def __post_init__(self) -> None:
-        def positive(name: str) -> None:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-
-        def nonnegative(name: str) -> None:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-
-        for name in ("phi_max", "sigma_max", "freq_scale_hz"):
-            positive(name)
-        for name in ("lambda_alarm", "energy_cost", "false_alarm_cost"):
-            nonnegative(name)
-        if self.injection_form not in INJECTION_FORMS:
-            raise ValueError(f"injection_form must be one of {list(INJECTION_FORMS)}, got "
-                             f"{self.injection_form!r}")
-        if self.knowledge not in ("links", "full"):
-            raise ValueError(f"knowledge must be 'links' or 'full', got {self.knowledge!r}")
-        if self.predictor not in (None, "hold", "lstm"):
-            raise ValueError(f"predictor must be None, 'hold' or 'lstm', got {self.predictor!r}")
-        if self.blas_threads is not None and int(self.blas_threads) < 1:
-            raise ValueError(f"blas_threads must be None or >= 1, got {self.blas_threads!r}")
-        if self.episode_steps is not None and not 1 <= int(self.episode_steps) <= MAX_EPISODE_STEPS:
-            raise ValueError(f"episode_steps must be None or in [1, {MAX_EPISODE_STEPS}], got "
-                             f"{self.episode_steps!r}")
-        if not isinstance(self.attacks, (str, type(None))):
-            object.__setattr__(self, "attacks", tuple(self.attacks))
-        links = self.compromised_links
-        if links is not None and links != _USE_CONFIG:
-            object.__setattr__(
-                self, "compromised_links", tuple((str(a), str(b)) for a, b in links))
+        for name, rule in OPTION_RULES.items():
+            object.__setattr__(self, name, check_option(name, getattr(self, name), rule))
+        object.__setattr__(self, "attacks", check_attacks(self.attacks))
+        object.__setattr__(self, "compromised_links", check_links(self.compromised_links))
 
 
 def resolve_config(cfg: ScenarioConfig, options: EnvOptions) -> ScenarioConfig:
     """The scenario with the options that change it applied (validated).
 
-    ``fdi.attack`` is cleared: scripted attacks are run by the core's :class:`AttackSuite`
-    (whose names :func:`rhpc_env.envs.suite.resolve_attack_names` takes from the scenario
-    before this).
+    The options that depend on the scenario are checked here, each error naming the option:
+    ``compromised_links`` must name the scenario's DGs and ``per_node`` must not exceed its
+    ``fdi.f`` (the f-local bound). ``fdi.attack`` is cleared: scripted attacks are run by the
+    core's :class:`AttackSuite` (whose names :func:`rhpc_env.envs.suite.resolve_attack_names`
+    takes from the scenario before this).
     """
     fdi = cfg.fdi
+    names = [dg.name for dg in cfg.dgs]
     if options.compromised_links != _USE_CONFIG:
+        for k, (src, dst) in enumerate(options.compromised_links or ()):
+            if src not in names or dst not in names:
+                raise ConfigError(f"compromised_links[{k}] = ({src!r}, {dst!r}) must name two "
+                                  f"DGs of the scenario, {names}")
         fdi = dataclasses.replace(fdi, links=options.compromised_links)
     if options.per_node is not None:
-        fdi = dataclasses.replace(fdi, per_node=int(options.per_node))
+        if options.per_node > fdi.f:
+            raise ConfigError(f"per_node = {options.per_node} exceeds the scenario's fdi.f = "
+                              f"{fdi.f} (the f-local bound: at most f compromised links per "
+                              f"receiver); allowed range is [0, {fdi.f}]")
+        fdi = dataclasses.replace(fdi, per_node=options.per_node)
     changes: dict[str, Any] = {"fdi": dataclasses.replace(fdi, attack=None)}
     if options.episode_steps is not None:
-        changes["episode_steps"] = int(options.episode_steps)
+        changes["episode_steps"] = options.episode_steps
     return cfg.replace(**changes)
 
 
@@ -265,19 +392,52 @@ def reset_options(options: Any, allowed: Sequence[str]) -> dict[str, Any]:
     return dict(options)
 
 
-def flat_action(action: Any, batch: int, size: int, role: str) -> np.ndarray:
-    """``action`` as a flat float64 array of batch * size values (the step's kernels clean it:
-    NaN -> 0, +-inf and out-of-range values clipped to [-1, 1]).
+def flat_action(action: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """``action`` as the flat float64 array the step's kernels take (they clean it: NaN -> 0,
+    +-inf and out-of-range values clipped to [-1, 1]), once it is checked: anything but numbers
+    is a TypeError, numbers of another shape than ``shape`` a ValueError, each naming ``what``
+    (e.g. "the attacker action (its action space (10,))") and what was given. These are
+    programming errors, not physics; the step raises them before anything is stepped."""
+    try:
+        a = action if isinstance(action, np.ndarray) else np.asarray(action)
+    except ValueError:  # a ragged nest of lists
+        a = np.empty((), dtype=object)
+    if a.dtype.kind not in "biuf":
+        raise TypeError(f"{what} must be numbers of shape {shape}, got "
+                        f"{type(action).__name__} {action!r:.80}")
+    if a.shape != shape:
+        raise ValueError(f"{what} must have shape {shape}, got shape {a.shape}")
+    return np.ascontiguousarray(a, dtype=np.float64).reshape(-1)
 
-    A wrong number of elements raises ValueError (it is a programming error, not physics).
-    """
-    a = np.asarray(action, dtype=np.float64)
-    if a.size != batch * size:
-        raise ValueError(
-            f"{role} action must have {size} values per environment "
-            f"({batch} environment(s)), got shape {a.shape}"
-        )
-    return np.ascontiguousarray(a.reshape(-1))
+
+COMPILE_NOTICE = ("rhpc_env: numba is compiling the simulator's kernels (the first run after an "
+                  "install or a change of the code: about a minute; cached for later runs)")
+"""The line :func:`announce_compilation` prints (to stderr) when the kernels compile."""
+
+
+class _CompileNotice(event.Listener):
+    """Prints :data:`COMPILE_NOTICE` once, when numba starts compiling a function of rhpc_env:
+    numba raises "numba:compile" only for a real compilation, never for a load from its cache."""
+
+    def __init__(self) -> None:
+        self.said = False
+
+    def on_start(self, ev: event.Event) -> None:
+        module = getattr(ev.data["dispatcher"].py_func, "__module__", "") or ""
+        if not self.said and module.startswith("rhpc_env"):
+            self.said = True
+            print(COMPILE_NOTICE, file=sys.stderr, flush=True)
+
+    def on_end(self, ev: event.Event) -> None:
+        """Nothing to say at the end."""
+
+
+@functools.cache
+def announce_compilation() -> None:
+    """From now on, say once on stderr when numba compiles a kernel of rhpc_env (a cold cache:
+    the first env after an install, or after an edit of a kernel's module); silent when every
+    kernel loads from numba's cache. Called by every env's constructor; once per process."""
+    event.register("numba:compile", _CompileNotice())
 
 
 @dataclass
@@ -369,6 +529,10 @@ class RHPCCore:
 
     ``attack_window``: a learning attacker must have a step to act (``fdi.start_s`` before the
     episode's last step, else a ConfigError); False skips the check (evaluation with no attack).
+
+    ``batched_actions``: :meth:`step` takes each learner's actions as (B, dim) (the vector
+    front ends), or, False, as (dim,) (the B = 1 front ends, whose action space that is); any
+    other shape is a ValueError (``action_shapes``).
     """
 
     def __init__(
@@ -378,11 +542,14 @@ class RHPCCore:
         learners: Sequence[str] = ROLES,
         options: EnvOptions | None = None,
         attack_window: bool = True,
+        batched_actions: bool = True,
     ) -> None:
         options = options or EnvOptions()
         learners = tuple(r for r in ROLES if r in tuple(learners))
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        num_envs = check_option("num_envs", num_envs, Rule("int", 1))
+        if not batched_actions and num_envs != 1:
+            raise ValueError(f"unbatched actions need num_envs = 1, got {num_envs}")
+        announce_compilation()
         self.options = options
         self.learners = learners
         self.attacker_learns = "attacker" in learners
@@ -460,6 +627,11 @@ class RHPCCore:
         self.att_dim = 2 * self.S
         self.def_dim = 3 * n if options.sigma_per_node else 3
         self._build_spaces()
+        batch = (b,) if batched_actions else ()
+        self.action_shapes = {r: batch + space.shape for r, space in self.action_spaces.items()}
+        self._action_what = {
+            r: f"the {r} action ({f'{b} envs x ' if batched_actions else ''}its action space "
+               f"{space.shape})" for r, space in self.action_spaces.items()}
         self._inv_std = 1.0 / np.asarray(cfg.detectors.residual_std, dtype=float)
         self._sigma_ref_flat = np.ascontiguousarray(
             np.tile(self.sigma_ref, n) if options.sigma_per_node else self.sigma_ref)
@@ -685,25 +857,30 @@ class RHPCCore:
     ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
         """Advance every env one step. Returns (rewards {role: (B,)}, terminated, truncated).
 
-        Actions: (B, dim) (or anything of B * dim elements) for the learning roles; ignored for
-        the others. NaN -> 0; +-inf and out-of-range values are clipped to [-1, 1].
+        Actions: numbers of shape ``action_shapes[role]`` ((B, dim), or (dim,) without
+        ``batched_actions``) for the learning roles, else a TypeError or ValueError before
+        anything is stepped (:func:`flat_action`); ignored for the others. NaN -> 0; +-inf and
+        out-of-range values are clipped to [-1, 1].
         """
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         b, opt = self.B, self.options
+        # both actions are checked before either kernel writes (the injection is in place)
+        a_att = flat_action(attacker_action, self.action_shapes["attacker"],
+                            self._action_what["attacker"]) if self.attacker_learns else None
+        a_def = flat_action(defender_action, self.action_shapes["defender"],
+                            self._action_what["defender"]) if self.defender_learns else None
         active = self.injection_active()
         injection = None
         if self.attacker_learns:
             injection = self._inj
             kernels.attacker_injection(
-                flat_action(attacker_action, b, self.att_dim, "attacker"), active,
-                self.slot_valid, self.slot_recv, self.slot_send, self._form,
+                a_att, active, self.slot_valid, self.slot_recv, self.slot_send, self._form,
                 float(opt.phi_max), PHI_CAP, self._phi, injection, self._hold)
         sigma = None
         if self.defender_learns:
-            sigma = kernels.defender_sigma(
-                flat_action(defender_action, b, self.def_dim, "defender"),
-                self._sigma_ref_flat, float(opt.sigma_max), self.R)
+            sigma = kernels.defender_sigma(a_def, self._sigma_ref_flat, float(opt.sigma_max),
+                                           self.R)
             if opt.sigma_per_node:
                 sigma = sigma.reshape(self.R, self.N, 3)
         with self._blas:
@@ -929,7 +1106,16 @@ __all__ = [
     "Field",
     "Group",
     "RHPCCore",
+    "COMPILE_NOTICE",
+    "OPTION_FLOOR",
+    "OPTION_LIMIT",
+    "OPTION_RULES",
+    "Rule",
     "action_to_sigma",
+    "announce_compilation",
+    "check_attacks",
+    "check_links",
+    "check_option",
     "cached_params",
     "check_info_mode",
     "flat_action",

@@ -8,6 +8,8 @@ model, :class:`agents.ReferenceDefender`), drawn per env and per episode from th
 generator (``seed + b`` for env b, the opponent draw from a generator of its own). The
 attack-free twin always runs, so both rewards are defined whichever role learns. Finished
 envs are reset in the same step (``terminal_observation`` in their info), as SB3 expects.
+The learner's actions must be the (num_envs, dim) array SB3 passes and each opponent's a
+batch of the same shape (nothing is reshaped); another shape is a ValueError before any step.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.envs.core import EnvOptions, RHPCCore
+from rhpc_env.envs.core import EnvOptions, RHPCCore, flat_action
 
 Policy = Callable[[np.ndarray], np.ndarray]
 OTHER = {"attacker": "defender", "defender": "attacker"}
@@ -60,6 +62,8 @@ class OpponentVecEnv(VecEnv):
         self.other = OTHER[role]
         self.opponents = [make(self.core) for make in opponents] if factories else list(opponents)
         self.weights = None if weights is None else _probabilities(weights, len(self.opponents))
+        self._what = [f"the {self.other} actions of opponent {i} ({type(p).__name__}, for "
+                      f"{num_envs} envs)" for i, p in enumerate(self.opponents)]
         self._pick = np.zeros(num_envs, dtype=np.int64)
         self._rng = np.random.default_rng()
         self._seeds: list[int | None] = [None] * num_envs
@@ -100,8 +104,8 @@ class OpponentVecEnv(VecEnv):
         for index, policy in enumerate(self.opponents):
             rows = self._pick == index
             if rows.any():
-                actions[rows] = np.asarray(policy(obs), dtype=np.float32).reshape(
-                    actions.shape)[rows]
+                actions[rows] = flat_action(policy(obs), actions.shape,
+                                            self._what[index]).reshape(actions.shape)[rows]
         return actions
 
     def step_async(self, actions: np.ndarray) -> None:

@@ -45,8 +45,12 @@ class RHPCParallelEnv(ParallelEnv):
 
     ## Action spaces (Box, float32, [-1, 1]; fixed at construction)
 
-    Every action is sanitised, never rejected: NaN -> 0, +-inf and values outside [-1, 1]
-    clipped to [-1, 1]. An action of the wrong size raises ``ValueError``.
+    Every action's values are sanitised, never rejected: NaN -> 0, +-inf and values outside
+    [-1, 1] clipped to [-1, 1]. Its form is checked, before anything is stepped: an action of
+    another shape than its space's (nothing is reshaped: (10, 1) or (2, 5) for a (10,) space)
+    is a ``ValueError``, one that is not numbers (a string, a dict) a ``TypeError``, and so is
+    an action for an agent that is not one of ``agents`` a ``ValueError``, each naming the agent,
+    the shape it needs and what it got.
 
     **attacker**, shape (2 S,): a[2 s + m] is the injection on slot s, dimension m (0 = P,
     1 = Q), in x units (a fraction of the sender's base power):
@@ -167,7 +171,9 @@ class RHPCParallelEnv(ParallelEnv):
     * termination: a power flow fails to converge (``info["powerflow_converged"]`` False;
       the state is frozen at the last converged step). Nothing raises inside ``step``.
     * truncation: after ``episode_steps`` steps (the scenario's, 1000 = 10 s, or the argument;
-      ``max_cycles`` is PettingZoo's name for it and sets it; ``env.core.T`` reads it).
+      ``max_cycles`` is PettingZoo's name for it and sets it; ``env.core.T`` reads it). The
+      Gymnasium views and vector envs truncate there too (the one time limit; their ids
+      register no ``max_episode_steps``, :mod:`rhpc_env.envs.registration`).
     Both agents end together; ``agents`` is then empty and ``step`` raises until ``reset``.
 
     ## Info (every agent, the same content; the nested dicts are shared between the agents)
@@ -202,36 +208,56 @@ class RHPCParallelEnv(ParallelEnv):
     a ValueError. A learning attacker needs a step that its injections act on: ``max_cycles``
     (or ``episode_steps``) must exceed ``fdi.start_s`` / dt (200 steps in the packaged scenarios),
     else the constructor raises :class:`rhpc_env.errors.ConfigError`. Keyword options
-    (:class:`rhpc_env.envs.core.EnvOptions`):
+    (:class:`rhpc_env.envs.core.EnvOptions`), each checked at construction: a value of another
+    type is a ``TypeError``, one out of its range a ``ValueError`` (``ConfigError`` for the
+    scenario-dependent ones), naming the option and what it allows. "int" means an ``int`` or a
+    numpy integer (a bool or a float is refused, even 300.0), "float" any real number but a
+    bool, finite and inside its range, "bool" only ``True`` / ``False`` (or ``numpy.bool_``):
 
-    | option            | default  | meaning                                                   |
-    |-------------------|----------|-----------------------------------------------------------|
-    | predictor         | None     | packet-loss predictor "hold" / "lstm" (None: the config's) |
-    | attacks           | None     | scripted attacks of a non-learning attacker: a name, a     |
-    |                   |          | list (one drawn per episode), "suite" (all of configs/     |
-    |                   |          | attacks), "none"; None: the config's fdi.attack or none    |
-    | compromised_links | "config" | fixed list of (sender, receiver) names, None = drawn at    |
-    |                   |          | reset (per_node per receiver), "config" = fdi.links        |
-    | per_node          | None     | drawn links per receiver (None: fdi.per_node)              |
-    | episode_steps     | None     | episode length T (None: the config's, 1000)                |
-    | phi_max           | 1.0      | injection scale (x units)                                  |
-    | injection_form    | "direct" | attacker action form: "direct", "rate" (increments of phi) |
-    |                   |          | or "hold" (increments of the value received); see Action   |
-    | knowledge         | "links"  | attacker sees its links only, or "full" (adds x, act, ref) |
-    | sigma_max         | 10.0     | upper end of the defender's sigma range                    |
-    | sigma_per_node    | False    | one sigma triple per DG instead of a global one            |
-    | lambda_alarm      | 0.1      | attacker penalty per alarm on its links                    |
-    | energy_cost       | 0.01     | attacker penalty per unit of energy                        |
-    | false_alarm_cost  | 0.1      | defender penalty per false alarm                           |
-    | freq_scale_hz     | 0.1      | frequency deviation that costs as much as 1.0 of band      |
-    | twin              | None     | run the attack-free twin (None: when the attacker learns)  |
-    | blas_threads      | 1        | BLAS threads in reset/step from 24 sim rows (None: as is)  |
+    | option            | type, range                 | default  | meaning                      |
+    |-------------------|-----------------------------|----------|------------------------------|
+    | predictor         | None, "hold" or "lstm"      | None     | packet-loss predictor (None: |
+    |                   |                             |          | the config's)                |
+    | attacks           | None, "suite", "none", a    | None     | scripted attacks of a non-   |
+    |                   | packaged attack name        |          | learning attacker, one drawn |
+    |                   | (``list_attacks()``), a     |          | per episode ("suite": all of |
+    |                   | YAML path, or a non-empty   |          | configs/attacks; None: the   |
+    |                   | list of names / paths       |          | config's fdi.attack or none) |
+    | compromised_links | "config", None, or a list   | "config" | fixed compromised links;     |
+    |                   | of (sender, receiver) pairs |          | None: drawn at reset         |
+    |                   | of two DG names of the      |          | (per_node per receiver);     |
+    |                   | scenario                    |          | "config": fdi.links          |
+    | per_node          | None or int in [0, fdi.f]   | None     | drawn links per receiver     |
+    |                   |                             |          | (None: fdi.per_node)         |
+    | episode_steps     | None or int in [1, 1e6]     | None     | episode length T, the one    |
+    |                   |                             |          | time limit (None: config's)  |
+    | phi_max           | float in [1e-6, 1e15]       | 1.0      | injection scale (x units;    |
+    |                   |                             |          | 1e15 caps the injection)     |
+    | injection_form    | "direct", "rate" or "hold"  | "direct" | attacker action form (see    |
+    |                   |                             |          | Action spaces)               |
+    | knowledge         | "links" or "full"           | "links"  | attacker sees its links only |
+    |                   |                             |          | or also x, activation, ref   |
+    | sigma_max         | float in [1e-6, 1e6],       | 10.0     | upper end of the defender's  |
+    |                   | >= the config's sigma       |          | sigma range                  |
+    | sigma_per_node    | bool                        | False    | one sigma triple per DG      |
+    | lambda_alarm      | float in [0, 1e6]           | 0.1      | attacker penalty per alarm   |
+    | energy_cost       | float in [0, 1e6]           | 0.01     | attacker penalty per energy  |
+    | false_alarm_cost  | float in [0, 1e6]           | 0.1      | defender penalty per false   |
+    |                   |                             |          | alarm                        |
+    | freq_scale_hz     | float in [1e-6, 1e6]        | 0.1      | frequency deviation costing  |
+    |                   |                             |          | as much as 1.0 of band       |
+    | twin              | None or bool                | None     | run the attack-free twin     |
+    |                   |                             |          | (None: when the attacker     |
+    |                   |                             |          | learns)                      |
+    | blas_threads      | None or int in [1, 1024]    | 1        | BLAS threads in reset/step   |
+    |                   |                             |          | from 24 sim rows (None: as   |
+    |                   |                             |          | is)                          |
 
     ``reset(options={"attack": name})`` forces the scripted attack of the episode (the index
     draw still happens, so the other draws stay those of the seed). Options that are not a dict
     are a TypeError, a misspelt key (``"atack"``) a ValueError naming the allowed keys, any other
-    unknown key is ignored with a warning. ``step`` takes a dict {agent: action}; anything else
-    is a TypeError.
+    unknown key is ignored with a warning. ``step`` takes a dict {agent: action} with an action
+    for every live agent and no other key; anything but a dict is a TypeError.
 
     ## Version history
 
@@ -242,7 +268,10 @@ class RHPCParallelEnv(ParallelEnv):
       and ``episode_steps: 600`` gives the old dynamics back). Added within v0 (observations,
       rewards and dynamics unchanged): the ``info`` argument ("flat", "minimal"),
       ``max_cycles`` and the attacker's ``injection_form`` "hold";
-      the option ``rate_form=True`` became ``injection_form="rate"``.
+      the option ``rate_form=True`` became ``injection_form="rate"``. Stricter within v0
+      (what runs is unchanged): every option is type- and range-checked, an action must have
+      its space's shape exactly, and the Gymnasium ids register no ``max_episode_steps`` (the
+      views truncate at ``episode_steps`` themselves, which ``env.spec`` reports).
     """
 
     metadata = {
@@ -271,12 +300,12 @@ class RHPCParallelEnv(ParallelEnv):
         self.info_mode = check_info_mode(info)
         if max_cycles is not None:
             steps = options.get("episode_steps")
-            if steps is not None and int(steps) != int(max_cycles):
+            if steps is not None and steps != max_cycles:
                 raise ValueError(f"max_cycles = {max_cycles} and episode_steps = {steps} are the "
                                  "same setting (the episode length): give one of them")
-            options["episode_steps"] = int(max_cycles)
+            options["episode_steps"] = max_cycles
         self.core = RHPCCore(config, 1, learners=tuple(agents),
-                             options=EnvOptions.from_kwargs(**options))
+                             options=EnvOptions.from_kwargs(**options), batched_actions=False)
         self.possible_agents = list(self.core.learners)
         self.agents: list[str] = []
         self.render_mode = render_mode
@@ -334,6 +363,10 @@ class RHPCParallelEnv(ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"missing actions for {missing}; every live agent acts each step")
+        if len(actions) != len(self.agents):
+            unknown = [a for a in actions if a not in self.agents]
+            raise ValueError(f"actions for {unknown}, which are not agents of this env; its "
+                             f"agents are {self.agents}")
         rewards, terminated, truncated = self.core.step(
             actions.get("attacker"), actions.get("defender"))
         obs = self._observations()

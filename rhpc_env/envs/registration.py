@@ -1,9 +1,8 @@
 """Registration of the environments with Gymnasium and PettingZoo (run by ``import rhpc_env``).
 
 Gymnasium (``gymnasium.make(id)`` / ``gymnasium.make_vec(id, num_envs=N,
-vectorization_mode="vector_entry_point")``), each with ``max_episode_steps=1000`` (the scenarios'
-T, ``ScenarioConfig.episode_steps``; the one time limit) and a ``vector_entry_point`` over the
-batched core:
+vectorization_mode="vector_entry_point")``), each with a ``vector_entry_point`` over the
+batched core; episodes of ``episode_steps`` steps (1000 in the scenarios):
 
 | id                              | view     | inside                                   |
 |---------------------------------|----------|------------------------------------------|
@@ -17,6 +16,23 @@ and ``RHPC-GridConnected-v0`` in both its parallel and AEC registries (the two-a
 PettingZoo env truncates itself at ``episode_steps``, so no ``max_cycles`` is registered;
 ``pettingzoo.make(kind, id, max_cycles=N)`` passes N, the env's name for ``episode_steps``).
 Registering twice is a no-op.
+
+One time limit: ``episode_steps``. The episode length is the env option ``episode_steps``
+(default the scenario's ``ScenarioConfig.episode_steps``, 1000), and every env truncates
+itself there, the Gymnasium views and vector envs as the PettingZoo env does. So the ids are
+registered with ``max_episode_steps=None``: a registered limit would be a second one, out of
+sight of the env's options, which ``gymnasium.make`` wraps around the env as a ``TimeLimit``
+and ``make_vec`` passes to the vector entry point (``gymnasium.make(id, episode_steps=2000)``
+was cut at 1000, and ``episode_steps=500`` ran on past its end on held random draws). The
+length that code reading ``env.spec.max_episode_steps`` looks for (the usual place for an
+episode length; SB3 itself reads none) stays right: :class:`EpisodeLimitSpec` writes each
+env's own limit into the spec that ``make`` / ``make_vec`` give it (1000 by default, N with
+``episode_steps=N``), so ``gymnasium.make(id).spec`` and a re-make from it agree with the env;
+``gymnasium.spec(id).max_episode_steps``, the registry entry before any option, is None. An
+explicit ``gymnasium.make(id, max_episode_steps=M)`` is Gymnasium's own ``TimeLimit`` on top
+(M < episode_steps cuts the episodes at M, a larger M never acts, though the wrapper's spec
+then says M); the vector envs take ``max_episode_steps`` as an argument, at most
+``episode_steps`` (a larger one is a ValueError).
 
 Without ``import rhpc_env``. Gymnasium 1.x (the project's range) has no plugin loader: its
 ``gymnasium.make`` only knows ids registered in the running process. Its replacement, the
@@ -32,9 +48,8 @@ entry points and has no module prefix: ``import rhpc_env`` before ``pettingzoo.m
 
 from __future__ import annotations
 
-from rhpc_env.config import ScenarioConfig
-
-EPISODE_STEPS = ScenarioConfig.episode_steps
+import copy
+from typing import Any
 
 GYM_IDS: dict[str, tuple[str, str]] = {
     "RHPC-Islanded-v0": ("islanded", "Attacker"),
@@ -47,6 +62,21 @@ PETTINGZOO_IDS: dict[str, str] = {
     "RHPC-Islanded-v0": "islanded",
     "RHPC-GridConnected-v0": "grid_connected",
 }
+
+
+class EpisodeLimitSpec:
+    """The ``spec`` attribute of the Gymnasium envs: the ``EnvSpec`` that ``gymnasium.make`` /
+    ``make_vec`` assign, kept with ``max_episode_steps`` set to the env's own time limit (its
+    ``max_episode_steps`` attribute, ``episode_steps``), since the ids register none."""
+
+    def __get__(self, env: Any, owner: type | None = None) -> Any:
+        return None if env is None else env.__dict__.get("_spec")
+
+    def __set__(self, env: Any, spec: Any) -> None:
+        if spec is not None:
+            spec = copy.copy(spec)
+            spec.max_episode_steps = env.max_episode_steps
+        env.__dict__["_spec"] = spec
 
 
 def register_envs() -> None:
@@ -66,7 +96,7 @@ def register_gymnasium_envs() -> None:
             id=env_id,
             entry_point=f"rhpc_env.envs.single:{view}Env",
             vector_entry_point=f"rhpc_env.envs.vector:{view}VectorEnv",
-            max_episode_steps=EPISODE_STEPS,
+            max_episode_steps=None,  # the env's own: episode_steps (module docstring)
             kwargs={"config": config},
         )
 
@@ -91,7 +121,7 @@ def register_pettingzoo_envs() -> None:
 
 
 __all__ = [
-    "EPISODE_STEPS",
+    "EpisodeLimitSpec",
     "GYM_IDS",
     "PETTINGZOO_IDS",
     "register_envs",

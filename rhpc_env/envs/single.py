@@ -13,15 +13,16 @@ batched core with B = 1. ``info``: "full" (default, the spec's nested dict), "fl
 only numpy arrays and scalars: ``"grid.vm_pu"``, ``"reward_terms.damage"``, ``"attack_id"``, ...;
 for TorchRL, skrl, Tianshou) or "minimal" (``{}``), e.g. ``gymnasium.make(id, info="flat")``.
 
-Episode end: ``terminated`` when a power flow fails (``info["powerflow_converged"]`` False).
-The time limit is the registered ``max_episode_steps`` (1000 = the scenarios' T): these views
-never truncate by themselves, Gymnasium's ``TimeLimit`` does. Stepping past the scenario's
-``episode_steps`` (without the wrapper, or with a larger limit) continues with the scenario's
-last random draws held and the time feature at 1. A warning says so once per env: at reset
-when the env's own spec has a larger ``max_episode_steps``, else at the first step past the
-horizon (``gymnasium.make(id, max_episode_steps=...)`` puts its limit on the ``TimeLimit``
-wrapper only, out of the env's sight). For short episodes pass both, e.g.
-``gymnasium.make(id, episode_steps=60, max_episode_steps=60)``.
+Episode end: ``terminated`` when a power flow fails (``info["powerflow_converged"]`` False),
+``truncated`` after ``episode_steps`` steps (the scenario's, 1000 = 10 s, or the option): the
+view truncates itself, so ``gymnasium.make(id, episode_steps=N)`` ends its episodes at step N
+exactly, whatever N. This is the one time limit: the ids are registered without
+``max_episode_steps`` (Gymnasium adds no ``TimeLimit``), and ``env.spec.max_episode_steps``
+reports ``episode_steps`` (see :mod:`rhpc_env.envs.registration`). An explicit
+``gymnasium.make(id, max_episode_steps=M)`` still wraps Gymnasium's ``TimeLimit`` around the
+view: M < episode_steps cuts the episodes at M, a larger M never acts. Stepping on after the
+truncation without ``reset`` holds the last random draws (the time feature stays 1) and warns
+once.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ import numpy as np
 
 from rhpc_env.config import ScenarioConfig
 from rhpc_env.envs.core import EnvOptions, RHPCCore, check_info_mode
+from rhpc_env.envs.registration import EpisodeLimitSpec
 
 
 class _RoleEnv(gym.Env):
@@ -42,6 +44,7 @@ class _RoleEnv(gym.Env):
     role: str = ""
     default_options: dict[str, Any] = {}
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
+    spec = EpisodeLimitSpec()
 
     def __init__(
         self,
@@ -55,7 +58,8 @@ class _RoleEnv(gym.Env):
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
         self.info_mode = check_info_mode(info)
         opts = EnvOptions.from_kwargs(**{**self.default_options, **options})
-        self.core = RHPCCore(config, 1, learners=(self.role,), options=opts)
+        self.core = RHPCCore(config, 1, learners=(self.role,), options=opts,
+                             batched_actions=False)
         self.observation_space = self.core.observation_spaces[self.role]
         self.action_space = self.core.action_spaces[self.role]
         self.render_mode = render_mode
@@ -70,26 +74,33 @@ class _RoleEnv(gym.Env):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        self._check_horizon()
         self.core.rngs[0] = self.np_random
         self.core.reset(options)
         if self._renderer is not None:
             self._renderer.reset()
         return self.core.observe(self.role)[0], self.core.info(0, self.info_mode)
 
+    @property
+    def max_episode_steps(self) -> int:
+        """The step at which the view truncates: ``episode_steps``."""
+        return self.core.T
+
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self.role == "attacker":
-            rewards, terminated, _ = self.core.step(attacker_action=action)
+            rewards, terminated, truncated = self.core.step(attacker_action=action)
         else:
-            rewards, terminated, _ = self.core.step(defender_action=action)
+            rewards, terminated, truncated = self.core.step(defender_action=action)
         obs = self.core.observe(self.role)[0]
         info = self.core.info(0, self.info_mode)
         if self._renderer is not None:
             self._renderer.record()
         if not self._warned_horizon and self.core.state.k[0] > self.core.T:
-            self._warn_horizon(f"step {int(self.core.state.k[0])} is past the scenario's "
-                               f"episode_steps = {self.core.T}")
-        return obs, float(rewards[self.role][0]), bool(terminated[0]), False, info
+            gym.logger.warn(
+                f"step {int(self.core.state.k[0])} is past the scenario's episode_steps = "
+                f"{self.core.T}, where the episode was truncated: call reset(); stepping on "
+                "holds the last random draws (and the time feature stays 1)")
+            self._warned_horizon = True
+        return obs, float(rewards[self.role][0]), bool(terminated[0]), bool(truncated[0]), info
 
     def render(self) -> np.ndarray | None:
         if self._renderer is None:
@@ -100,22 +111,6 @@ class _RoleEnv(gym.Env):
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
-
-    def _check_horizon(self) -> None:
-        """Warn at reset when the env's own spec runs past the scenario's horizon."""
-        spec = self.spec
-        limit = getattr(spec, "max_episode_steps", None)
-        if not self._warned_horizon and limit is not None and limit > self.core.T:
-            self._warn_horizon(f"max_episode_steps = {limit} exceeds the scenario's "
-                               f"episode_steps = {self.core.T}")
-
-    def _warn_horizon(self, what: str) -> None:
-        gym.logger.warn(
-            f"{what}: past it the last random draws are held (and the time feature stays 1). "
-            f"Pass max_episode_steps={self.core.T} to gymnasium.make for matching episodes, or "
-            "episode_steps=N (with max_episode_steps=N) for other lengths."
-        )
-        self._warned_horizon = True
 
 
 class AttackerEnv(_RoleEnv):

@@ -12,8 +12,11 @@ with that seed (up to the power flow's ~1e-9 tolerance).
   ``SAME_STEP``: a member that ends is reset in the same step, its last observation and info in
   ``info["final_obs"]`` / ``info["final_info"]`` (masks ``_final_obs`` / ``_final_info``);
   ``DISABLED``: no autoreset (restart members with ``reset(options={"reset_mask": mask})``,
-  Gymnasium's convention). Truncation at ``max_episode_steps`` (make_vec passes the
-  registered 1000; default: the scenario's ``episode_steps``). info is a dict of arrays with the
+  Gymnasium's convention). Truncation at ``episode_steps`` (the option, default the scenario's
+  1000; the ids register no ``max_episode_steps``, see :mod:`rhpc_env.envs.registration`), or
+  earlier at ``max_episode_steps`` when given (at most ``episode_steps``: a larger one is a
+  ValueError, as the episode's random draws end there); ``env.spec.max_episode_steps`` reports
+  the limit. info is a dict of arrays with the
   env axis first (the ParallelEnv's keys); ``info="flat"``: one level, only numpy arrays
   (``"grid.vm_pu"`` (B, 33), ``"attack_id"`` (B,), ...), ``"minimal"``: ``{}`` (plus the
   SAME_STEP ``final_*`` keys). Both classes derive from ``gymnasium.vector.VectorEnv`` directly
@@ -42,9 +45,12 @@ from rhpc_env.envs.core import (
     RESET_OPTIONS,
     EnvOptions,
     RHPCCore,
+    Rule,
     check_info_mode,
+    check_option,
     reset_options,
 )
+from rhpc_env.envs.registration import EpisodeLimitSpec
 
 
 def _seeds(seed: int | list[int | None] | None, n: int) -> list[int | None]:
@@ -70,13 +76,13 @@ def _autoreset_mode(mode: AutoresetMode | str) -> AutoresetMode:
                      f"got {mode!r}")
 
 
-def _warn_horizon(limit: int, horizon: int) -> None:
-    if limit > horizon:
-        gym.logger.warn(
-            f"max_episode_steps = {limit} exceeds the scenario's episode_steps = {horizon}: past "
-            f"it the last random draws are held. Pass max_episode_steps={horizon} for matching "
-            "episodes."
-        )
+def time_limit(max_episode_steps: Any, horizon: int) -> int:
+    """The step at which a vector env truncates: ``max_episode_steps``, an integer in [1,
+    ``horizon``] (the episode's ``episode_steps``), or None for ``horizon``; a larger value is a
+    ValueError (the episode's random draws end at its horizon; pass ``episode_steps``)."""
+    limit = check_option("max_episode_steps", max_episode_steps,
+                         Rule("int", 1, horizon, optional=True))
+    return horizon if limit is None else limit
 
 
 class _RoleVectorMixin:
@@ -88,6 +94,7 @@ class _RoleVectorMixin:
 
     role: str = ""
     default_options: dict[str, Any] = {}
+    spec = EpisodeLimitSpec()
 
     def __init__(
         self,
@@ -103,9 +110,8 @@ class _RoleVectorMixin:
         self.info_mode = check_info_mode(info)
         opts = EnvOptions.from_kwargs(**{**self.default_options, **options})
         self.core = RHPCCore(config, num_envs, learners=(self.role,), options=opts)
-        self.num_envs = num_envs
-        self.max_episode_steps = int(max_episode_steps or self.core.T)
-        _warn_horizon(self.max_episode_steps, self.core.T)
+        self.num_envs = self.core.B
+        self.max_episode_steps = time_limit(max_episode_steps, self.core.T)
         mode = _autoreset_mode(autoreset_mode)
         self.autoreset_mode = mode
         if render_mode not in (None, "rgb_array"):
@@ -217,8 +223,9 @@ class RHPCVecEnv(VecEnv):
     inside, unless ``attacks`` says otherwise). Seeds: ``seed(s)`` gives member b the seed
     s + b at the next ``reset()`` (SB3's convention); unseeded members draw from OS entropy.
     Episodes end at termination (power-flow failure) or after ``max_episode_steps`` (default
-    the scenario's ``episode_steps``); a finished member is reset in the same step and its last
-    observation is ``infos[b]["terminal_observation"]``.
+    and most: ``episode_steps``); a finished member is reset in the same step and its last
+    observation is ``infos[b]["terminal_observation"]``. ``step_async`` takes the (num_envs,
+    dim) array SB3 passes; another shape is a ValueError at ``step_wait``, before any step.
     """
 
     def __init__(
@@ -242,8 +249,7 @@ class RHPCVecEnv(VecEnv):
         self.role = role
         self.core = RHPCCore(config, num_envs, learners=(role,),
                              options=EnvOptions.from_kwargs(**{**defaults, **options}))
-        self.max_episode_steps = int(max_episode_steps or self.core.T)
-        _warn_horizon(self.max_episode_steps, self.core.T)
+        self.max_episode_steps = time_limit(max_episode_steps, self.core.T)
         self.infos_mode = infos
         self.render_mode = render_mode
         self._renderer = None
@@ -327,4 +333,4 @@ class RHPCVecEnv(VecEnv):
         return [False for _ in self._get_indices(indices)]
 
 
-__all__ = ["AttackerVectorEnv", "DefenderVectorEnv", "RHPCVecEnv"]
+__all__ = ["AttackerVectorEnv", "DefenderVectorEnv", "RHPCVecEnv", "time_limit"]
