@@ -410,6 +410,11 @@ def test_hold_form_does_nothing_before_the_attack_starts():
         assert not np.any(env.core.last_info.phi)
 
 
+def test_removed_blas_threads_option_says_why():
+    with pytest.raises(TypeError, match="blas_threads.*removed.*nothing in reset or step"):
+        par_env(blas_threads=1)
+
+
 def test_removed_rate_form_option_says_what_replaces_it():
     with pytest.raises(TypeError, match="injection_form='rate'"):
         par_env(rate_form=True)

@@ -334,8 +334,6 @@ BAD_OPTIONS = [
     ("energy_cost", -0.1, ValueError, "energy_cost must be a finite number in"),
     ("false_alarm_cost", False, TypeError, "false_alarm_cost must be a finite number"),
     ("freq_scale_hz", 1e-300, ValueError, "freq_scale_hz must be a finite number > 0"),
-    ("blas_threads", 0, ValueError, r"blas_threads must be an integer in \[1, 1024\] or None"),
-    ("blas_threads", 2.0, TypeError, "blas_threads must be an integer"),
     ("knowledge", 1, TypeError, "knowledge must be one of 'links' or 'full'"),
     ("knowledge", "all", ValueError, "knowledge must be one of 'links' or 'full'"),
     ("predictor", "oracle", ValueError, "predictor must be one of None, 'hold' or 'lstm'"),

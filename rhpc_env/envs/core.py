@@ -18,16 +18,15 @@ of the front end; a vector env seeds member b with seed + b, as Gymnasium and SB
 order at each episode start: the scripted-attack index (only when the non-learning attacker has
 more than one attack to choose from), then everything ``sim.reset`` draws (load path, delays,
 losses, compromised links, attack signs/phases). Nothing reads global numpy or torch state, so
-one seed gives one trajectory alone or in a batch (to the power flow's tolerance, ~1e-9: a
-batch iterates until its slowest row converges). Per-env restarts use ``sim.reset_members``.
+one seed gives one trajectory, bit for bit alone or in a batch (every row's arithmetic is its
+own) and on every machine (no BLAS or numpy SIMD transcendental on the path: see
+:mod:`rhpc_env.control.predictor` and :mod:`rhpc_env.grid.powerflow`). Per-env restarts use
+``sim.reset_members``.
 
 Performance. One step is one ``sim.step`` on the whole batch plus a compiled kernel each for
 the attacker's injection, the defender's sigma, the rewards and each role's observation
 (:mod:`rhpc_env.envs.kernels`, numpy's arithmetic bit for bit; no Python loop over the batch;
-numpy's per-call overhead made those ~200 us of a B = 1 step). From ``BLAS_BATCH`` sim rows
-on, BLAS is limited to one thread inside ``reset``/``step`` (``blas_threads``; restored
-afterwards): OpenBLAS' threaded complex matmul on the power flow's small matrices is ~100x
-slower than the single-threaded one.
+numpy's per-call overhead made those ~200 us of a B = 1 step).
 """
 
 from __future__ import annotations
@@ -88,7 +87,11 @@ def check_info_mode(mode: Any) -> str:
 INJECTION_FORMS = {"direct": 0, "rate": 1, "hold": 2}
 """The attacker's action forms (see the ParallelEnv docstring) and their kernel codes."""
 
-REMOVED_OPTIONS = {"rate_form": "pass injection_form='rate' (rate_form=True) or 'direct'"}
+REMOVED_OPTIONS = {
+    "rate_form": "pass injection_form='rate' (rate_form=True) or 'direct'",
+    "blas_threads": "nothing in reset or step calls BLAS any more (the LSTM and the power flow "
+                    "are compiled), so there is nothing to limit: drop the argument",
+}
 """Env options that no longer exist, with what to pass instead."""
 
 
@@ -179,7 +182,6 @@ OPTION_RULES: dict[str, Rule] = {
     "false_alarm_cost": Rule("float", 0.0, OPTION_LIMIT),
     "freq_scale_hz": Rule("float", OPTION_FLOOR, OPTION_LIMIT),
     "twin": Rule("bool", optional=True),
-    "blas_threads": Rule("int", 1, 1024, optional=True),
 }
 """The scalar env options' rules (``attacks`` and ``compromised_links`` have their own checks:
 :func:`check_attacks`, :func:`check_links`)."""
@@ -252,7 +254,6 @@ class EnvOptions:
     false_alarm_cost: float = 0.1
     freq_scale_hz: float = 0.1
     twin: bool | None = None
-    blas_threads: int | None = 1
 
     @classmethod
     def from_kwargs(cls, **kwargs: Any) -> EnvOptions:
@@ -315,40 +316,6 @@ def cached_params(cfg: ScenarioConfig, predictor: str) -> sim.SimParams:
     predictor keeps scratch buffers: step envs of one process from one thread at a time;
     vectorise across processes with SubprocVecEnv / AsyncVectorEnv, which copy it)."""
     return sim.make_params(cfg, predictor=predictor)
-
-
-class _BlasLimit:
-    """Context manager: numpy's BLAS limited to ``n`` threads inside, restored on exit."""
-
-    _libs: list | None = None
-
-    def __init__(self, n: int | None) -> None:
-        self.n = n
-        self._old: list[int] = []
-
-    @classmethod
-    def libs(cls) -> list:
-        if cls._libs is None:
-            from threadpoolctl import ThreadpoolController
-
-            cls._libs = list(ThreadpoolController().select(user_api="blas").lib_controllers)
-        return cls._libs
-
-    def __enter__(self) -> None:
-        if self.n is None:
-            return
-        libs = self.libs()
-        self._old = [lib.num_threads for lib in libs]
-        for lib, old in zip(libs, self._old, strict=True):
-            if old != self.n:
-                lib.set_num_threads(self.n)
-
-    def __exit__(self, *exc: object) -> None:
-        if self.n is None:
-            return
-        for lib, old in zip(self.libs(), self._old, strict=True):
-            if old != self.n:
-                lib.set_num_threads(old)
 
 
 def action_to_sigma(a: np.ndarray, sigma_ref: np.ndarray, sigma_max: float) -> np.ndarray:
@@ -593,10 +560,6 @@ class RHPCCore:
                 f"for the episodes' random draws, over the {MAX_DRAW_BYTES / 2**30:.0f} GiB limit:"
                 " use fewer envs or shorter episodes")
         self._attacked = np.concatenate([np.ones(b, bool), np.zeros(self.R - b, bool)])
-        # Below BLAS_BATCH rows the power flow runs compiled and the only BLAS call is the
-        # LSTM's small gate product, which OpenBLAS keeps on one thread: no limit needed
-        # (setting and restoring it costs ~8 us a step).
-        self._blas = _BlasLimit(None)  # TODO(lead): BLAS is off the step path; remove
 
         # Attacker slots: the fixed list of compromised links, or per_node per receiver.
         fdi = cfg.fdi
@@ -762,12 +725,11 @@ class RHPCCore:
         twins = [copy.deepcopy(r) for r in rngs] if self.twin else []
         full = self.state is None or mask.all()
         mask_r = np.concatenate([mask, mask]) if self.twin else mask
-        with self._blas:
-            if full:
-                state = sim.reset(self.params, rngs + twins, attacked=self._attacked)
-            else:
-                state = sim.reset_members(self.params, self.state, mask_r, rngs + twins,
-                                          attacked=self._attacked)
+        if full:
+            state = sim.reset(self.params, rngs + twins, attacked=self._attacked)
+        else:
+            state = sim.reset_members(self.params, self.state, mask_r, rngs + twins,
+                                      attacked=self._attacked)
         self._kind = kinds if full else self._kind.copy()
         if not full:
             self._kind[idx] = kinds
@@ -883,9 +845,8 @@ class RHPCCore:
                                            self.R)
             if opt.sigma_per_node:
                 sigma = sigma.reshape(self.R, self.N, 3)
-        with self._blas:
-            state, info = sim.step(self.params, self.state, injection=injection, sigma=sigma,
-                                   hold=self._hold if self._form == 2 else None)
+        state, info = sim.step(self.params, self.state, injection=injection, sigma=sigma,
+                               hold=self._hold if self._form == 2 else None)
         self.state = state
         self.last_info = info
         al = info.alarms

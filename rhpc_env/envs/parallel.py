@@ -249,9 +249,6 @@ class RHPCParallelEnv(ParallelEnv):
     | twin              | None or bool                | None     | run the attack-free twin     |
     |                   |                             |          | (None: when the attacker     |
     |                   |                             |          | learns)                      |
-    | blas_threads      | None or int in [1, 1024]    | 1        | BLAS threads in reset/step   |
-    |                   |                             |          | from 24 sim rows (None: as   |
-    |                   |                             |          | is)                          |
 
     ``reset(options={"attack": name})`` forces the scripted attack of the episode (the index
     draw still happens, so the other draws stay those of the seed). Options that are not a dict
@@ -271,7 +268,11 @@ class RHPCParallelEnv(ParallelEnv):
       the option ``rate_form=True`` became ``injection_form="rate"``. Stricter within v0
       (what runs is unchanged): every option is type- and range-checked, an action must have
       its space's shape exactly, and the Gymnasium ids register no ``max_episode_steps`` (the
-      views truncate at ``episode_steps`` themselves, which ``env.spec`` reports).
+      views truncate at ``episode_steps`` themselves, which ``env.spec`` reports). Arithmetic
+      within v0: the LSTM's tanh and gate products and the power flow's Z-bus became
+      machine-independent compiled code (trajectories move by float32 rounding, 1e-9 to 1e-7,
+      and bit for bit the same on every BLAS kernel and CPU); the option ``blas_threads`` is
+      gone with the BLAS calls it limited (passing it says so).
     """
 
     metadata = {
