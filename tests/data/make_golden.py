@@ -5,14 +5,14 @@ code against. Re-run it only when a change of the simulator's semantics is inten
 in the commit): it freezes what ``sim.step`` computes, so that optimisations can be checked to
 change nothing.
 
-Cases: both modes x the four protocols x both predictors with the scripted exponential attack
-from ``START_S`` (150 steps, batch of seeds [3, 7, 3] with the last an attack-free twin of the
-first), quasi-static, plus two cases of the dynamic default, plus variants that reach the
-other branches: external injections of 1e12 / 1e20 / +-inf / NaN with per-node sigma, per-member resets (members at different steps) with per-batch sigma,
-attention disabled, the literal paper softmax with a GFL output lag and PCC losses, the replay
-and covert attacks, the LSTM with a float64 cell, no scripted attack (external injections only,
-as for a learned attacker), and batches of 25 and 50 (the LSTM in more than one chunk; 25
-steps, fingerprints only).
+Cases: both modes x the four protocols x both predictors with the scripted exponential attack from
+``START_S`` (150 steps, batch of seeds [3, 7, 3] with the last an attack-free twin of the first),
+quasi-static, plus two cases of the dynamic default, plus variants that reach the other branches:
+external injections of 1e12 / 1e20 / +-inf / NaN with per-node sigma, per-member resets (members at
+different steps) with per-batch sigma, attention disabled, the literal paper softmax with a GFL
+output lag and PCC losses, the replay and covert attacks, the LSTM with a float64 cell, no scripted
+attack (external injections only, as for a learned attacker), and batches of 25 and 50 (the LSTM in
+more than one chunk; 25 steps, fingerprints only).
 
 Every case passes bit for bit (so far below the test's 1e-9) under each BLAS kernel this
 machine can run (``OPENBLAS_CORETYPE`` Haswell, Zen, Sandybridge, Nehalem, Prescott) and
