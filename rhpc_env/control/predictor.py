@@ -272,11 +272,21 @@ def _tanh(x):  # pragma: no cover (compiled)
 
 @numba.njit(cache=True, error_model="numpy")
 def _tanh_into(z, out):  # pragma: no cover (compiled)
-    """out = tanh(z) elementwise (2-D arrays of one shape), computed in float64 by
-    :func:`_tanh` and rounded once to out's dtype."""
+    """out = tanh(z) elementwise (2-D arrays of one shape, not the same array: the compiler's
+    check that they do not overlap would fail and the loop run unvectorised, ~5x slower; see
+    :func:`_tanh_in_place`), computed in float64 by :func:`_tanh` and rounded once to out's
+    dtype."""
     for i in range(z.shape[0]):
         for k in range(z.shape[1]):
             out[i, k] = _tanh(np.float64(z[i, k]))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _tanh_in_place(z):  # pragma: no cover (compiled)
+    """z = tanh(z) elementwise (2-D), as :func:`_tanh_into`."""
+    for i in range(z.shape[0]):
+        for k in range(z.shape[1]):
+            z[i, k] = _tanh(np.float64(z[i, k]))
 
 
 @numba.njit(cache=True)
@@ -538,7 +548,7 @@ class LSTMPredictor(Predictor):
             _lstm_inputs(v2, last, age1, self._gain, self._offset, w.age_max, w.input_clip,
                          h_old, cells, c0, u)
             _matmul_into(self._w, u, t)
-            _tanh_into(t, t)
+            _tanh_in_place(t)
             _lstm_cell(t, c_old, cells, c0, c)
             _tanh_into(c, tanh_c)
             _lstm_output(t, c, tanh_c, cells, c0, self._wo, self._bo, self._out_scale, v2,
