@@ -33,10 +33,12 @@ def tp():
 
 @pytest.fixture(scope="module")
 def trained(tp):
-    """A tiny LSTM trained for ~3 s (30 epochs; the time cap is a safety net) on synthetic ramps,
-    and its held-out report."""
+    """A tiny LSTM trained for 30 epochs (~3 s) on synthetic ramps, and its held-out report.
+    The time cap is far above the run: ``train`` paces its learning rate by the larger of the
+    epochs' and the cap's fraction used, so a cap of 1 min changed the schedule (and failed the
+    ramp test) on a loaded machine."""
     data = tp.synthetic_trajectories(16, 300, seed=11)
-    return tp.train(data, hidden=8, epochs=30, max_minutes=1.0, seed=0, window=100,
+    return tp.train(data, hidden=8, epochs=30, max_minutes=10.0, seed=0, window=100,
                     log=lambda s: None)
 
 
