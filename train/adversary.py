@@ -38,6 +38,13 @@ per alarm.
 ``--resume`` continues a run from its newest checkpoint that loads (a torn one is skipped, and
 said so) with the arguments in its ``args.json``; of the flags given with it, only those in
 ``MAY_CHANGE`` may differ from the run's (a larger ``--total-timesteps`` extends it).
+``--overwrite`` replaces only a run folder of this script (its ``.rhpc-run.json``), never other
+files; a run holds the lock ``<run folder>/.rhpc-run.lock`` while it runs, so a second run,
+resume or overwrite of the same folder is refused. Every argument, ``--defender-model``
+(loaded dry) and ``--out`` (writable) are checked before anything is written. Ctrl-C or
+SIGTERM while training writes a checkpoint of the weights so far and ends with one line
+("interrupted at N steps; checkpoint written to ...; continue with --resume"), status 130 or
+143.
 """
 
 from __future__ import annotations
@@ -70,18 +77,26 @@ from rhpc_env.evaluation import (  # noqa: E402
     defender_config,
     evaluate,
     model_options,
+    options_path,
     paired_difference_ci,
     save_options,
     summarise,
 )
 from rhpc_env.training import (  # noqa: E402
+    EVAL_SEEDS,
     MAX_NUM_ENVS,
+    SCALE,
     SEED,
+    THREADS,
+    WEIGHT,
     AtomicCheckpoint,
+    Interrupted,
+    NotWritableError,
     ProgressBar,
     Range,
+    Run,
     RunError,
-    announce_compile,
+    StopOnSignal,
     atomic_save_model,
     atomic_save_normalization,
     atomic_write_bytes,
@@ -89,19 +104,25 @@ from rhpc_env.training import (  # noqa: E402
     begin_run,
     check_choices,
     check_layers,
+    check_model,
     check_ranges,
     check_rollout,
+    check_seed_span,
     checkpoints,
+    claim_run,
     default_run_name,
     env_mode,
     explicit_flags,
     fail,
+    holds_files,
     load_newest,
     make_env_options,
     note_unreadable,
     open_run,
     parse_args,
+    run_script,
     vecnormalize_path,
+    writing,
 )
 
 
@@ -153,13 +174,16 @@ RULES = {
     "ent_coef": Range(0, 1),
     "seed": SEED,
     "checkpoint_every": Range(1),
-    "eval_seeds": Range(1),
+    "eval_seeds": EVAL_SEEDS,
     "eval_seed_start": SEED,
-    "threads": Range(1),
+    "threads": THREADS,
+    "phi_max": SCALE,
+    "lambda_alarm": WEIGHT,
+    "energy_cost": WEIGHT,
     "log_std_init": Range(-20, 2),
     "alarm_budget": Range(0, 1),
 }
-"""Allowed ranges of the numeric arguments (the env options are EnvOptions' own rules)."""
+"""Allowed ranges of the numeric arguments (the env options are also EnvOptions' own rules)."""
 
 MAY_CHANGE = ("total_timesteps", "checkpoint_every", "eval_seeds", "eval_seed_start", "threads",
               "alarm_budget")
@@ -174,8 +198,11 @@ the exponential down)."""
 
 
 def validate(args: Args) -> None:
-    """A :class:`ConfigError` naming the first argument outside its allowed values."""
+    """A :class:`ConfigError` naming the first argument outside its allowed values (the
+    scenario and the env options built, the defender's model only found: see
+    :func:`check_models`)."""
     check_ranges(args, RULES)
+    check_seed_span("eval_seed_start", "eval_seeds", args)
     check_layers("net_arch", args.net_arch)
     check_rollout(args.n_steps, args.num_envs, args.batch_size)
     env_mode(args.env, "Attacker")
@@ -190,6 +217,15 @@ def validate(args: Args) -> None:
         raise ConfigError("--defender rhpc-tuned needs --defender-model (a trained defender's "
                           ".zip)")
     env_options(args)
+    defender_config(scenario(args), args.defender)  # the scenario loads
+
+
+def check_models(args: Args) -> None:
+    """A :class:`ConfigError` unless ``--defender-model`` (if given) is a trained defender that
+    loads and fits the scenario (:func:`rhpc_env.training.check_model`)."""
+    if args.defender_model is not None:
+        check_model(Path(args.defender_model), "defender", [scenario(args)], env_options(args),
+                    "--defender-model")
 
 
 def env_options(args: Args) -> EnvOptions:
@@ -248,18 +284,38 @@ def resumed_model(args: Args, folder: Path) -> PPO:
 
 
 def train(args: Args, model: PPO, folder: Path) -> float:
-    """Train up to ``--total-timesteps`` (whole rollouts); returns this call's training time."""
+    """Train up to ``--total-timesteps`` (whole rollouts); returns this call's training time.
+    An interrupt writes a checkpoint of the weights so far and raises :class:`Interrupted`
+    saying where."""
     done = model.num_timesteps
     start = time.perf_counter()
     if done >= args.total_timesteps:
         print(f"the run is at {done} steps (--total-timesteps {args.total_timesteps}): "
               f"nothing to train")
         return 0.0
-    model.learn(total_timesteps=args.total_timesteps - done, reset_num_timesteps=done == 0,
-                tb_log_name="ppo",
-                callback=[ProgressBar("attacker"),
-                          AtomicCheckpoint(folder / "checkpoints", args.checkpoint_every)])
+    bar = ProgressBar("attacker")
+    checkpoint = AtomicCheckpoint(folder / "checkpoints", args.checkpoint_every)
+    try:
+        with StopOnSignal() as stop:
+            model.learn(total_timesteps=args.total_timesteps - done,
+                        reset_num_timesteps=done == 0, tb_log_name="ppo",
+                        callback=[bar, checkpoint, stop])
+    except KeyboardInterrupt as err:
+        bar.close()
+        path = checkpoint.save_learned()
+        raise Interrupted.of(err, f"interrupted at {model.num_timesteps:,} steps; checkpoint "
+                                  f"written to {path}; continue with --resume") from None
     return time.perf_counter() - start
+
+
+def resume_flags(folder: Path) -> list[str]:
+    """How another script (``train/defender.py``, ``train/exploit.py``) takes up a run folder
+    of this one that a killed or interrupted run left: ``--resume`` from its newest checkpoint,
+    ``--overwrite`` when it stopped before its first (nothing in it to lose), none when the
+    folder is missing or empty."""
+    if checkpoints(folder / "checkpoints"):
+        return ["--resume"]
+    return ["--overwrite"] if holds_files(folder) else []
 
 
 def report(args: Args, model_path: Path) -> dict:
@@ -347,21 +403,34 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     try:
         args, folder = open_run(args, explicit_flags(Args, argv),
-                                default_run_name(args.env, args.seed), MAY_CHANGE)
+                                default_run_name(args.env, args.seed), MAY_CHANGE, "adversary")
         validate(args)
-        torch.set_num_threads(args.threads)
-        announce_compile()
+        check_models(args)
+        run = claim_run(args, folder, "adversary")
+    except (RunError, ConfigError, NotWritableError) as err:
+        fail(err)
+    with run:
+        return train_and_report(run, start)
+
+
+def train_and_report(run: Run, start: float) -> int:
+    """Build (or resume) the model, train it, save it and write the report, in the run's
+    claimed folder."""
+    args, folder = run.args, run.folder
+    torch.set_num_threads(args.threads)
+    try:
         model = resumed_model(args, folder) if args.resume else new_model(args, folder)
     except (RunError, ConfigError) as err:
         fail(err)
-    begin_run(args, folder)
+    begin_run(run)
     print(f"run folder {folder}")
     train_s = train(args, model, folder)
     model_path = folder / "model.zip"
     atomic_save_model(model, model_path)
     if model.get_vec_normalize_env() is not None:
         atomic_save_normalization(model.get_vec_normalize_env(), model_path)
-    save_options(model_path, env_options(args), role="attacker")
+    with writing(options_path(model_path)):
+        save_options(model_path, env_options(args), role="attacker")
     rep = report(args, model_path)
     rep.update(train_seconds=train_s, total_seconds=time.perf_counter() - start,
                total_timesteps=int(model.num_timesteps), args=dataclasses.asdict(args))
@@ -375,4 +444,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

@@ -34,7 +34,14 @@ the round's attacker run ``attacker/`` with its ``model.zip``) and ``state.json`
 ``defender.zip`` and the report. ``--resume`` continues after the newest round whose two models
 load (a torn one is skipped, and said so), with the arguments in the run's ``args.json``; of
 the flags given with it only those in ``MAY_CHANGE`` may differ from the run's (a larger
-``--rounds`` extends it).
+``--rounds`` extends it). Ctrl-C or SIGTERM in a round's defender phase writes a checkpoint of
+the defender so far (``rounds/round_<r>/checkpoints/``), in its attacker phase the attacker's
+run writes one, and ``rounds/round_<r>/interrupted.json`` records the phase: ``--resume``
+continues that round there (a round a crash left unfinished is redone whole); the command
+ends with one line, status 130 or 143. ``--overwrite`` replaces only a run folder of this
+script, a running run's folder (locked: its ``.rhpc-run.lock``) is refused, and every
+argument, every ``--attacker-models`` model (loaded dry: its sidecar files, its role, its
+spaces) and ``--out`` (writable) are checked before anything is written.
 
 The report (``report.json``, ``report.md``) sets the tuned defender beside the paper's fixed
 sigma on ``--eval-seeds`` held-out seeds (never used in training), against no attack, every
@@ -68,7 +75,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecMonitor, VecNormalize  #
 from agents import NoAttack, ScriptedAttackPolicy, load_sb3_policy  # noqa: E402
 from agents.loader import normalizer_path  # noqa: E402
 from agents.policies import ConstantFeatures  # noqa: E402
-from rhpc_env.config import ConfigError  # noqa: E402
+from rhpc_env.config import ConfigError, load_config  # noqa: E402
 from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.envs.opponent import ConcatVecEnv, OpponentVecEnv  # noqa: E402
@@ -79,24 +86,34 @@ from rhpc_env.evaluation import (  # noqa: E402
     options_path,
     paired_difference_ci,
     save_options,
-    saved_options,
     summarise,
 )
 from rhpc_env.training import (  # noqa: E402
+    EVAL_SEEDS,
     MAX_NUM_ENVS,
+    SCALE,
     SEED,
+    THREADS,
+    WEIGHT,
+    AtomicCheckpoint,
+    Interrupted,
+    NotWritableError,
     ProgressBar,
     Range,
+    Run,
     RunError,
-    announce_compile,
+    StopOnSignal,
     atomic_save_model,
     atomic_save_normalization,
     atomic_write_bytes,
     atomic_write_json,
     begin_run,
     check_layers,
+    check_model,
     check_ranges,
     check_rollout,
+    check_seed_span,
+    claim_run,
     default_run_name,
     env_mode,
     explicit_flags,
@@ -108,7 +125,10 @@ from rhpc_env.training import (  # noqa: E402
     note_unreadable,
     open_run,
     parse_args,
+    planned_timesteps,
+    run_script,
     vecnormalize_path,
+    writing,
 )
 
 POLICIES = ("state", "constant")
@@ -165,39 +185,56 @@ RULES = {
     "log_std_init": Range(-20, 2),
     "sde_sample_freq": Range(-1),
     "seed": SEED,
-    "meta_seeds": Range(1),
+    "sigma_max": SCALE,
+    "meta_seeds": EVAL_SEEDS,
     "meta_seed_start": SEED,
-    "meta_gain": Range(0),
-    "eval_seeds": Range(1),
+    "meta_gain": WEIGHT,
+    "eval_seeds": EVAL_SEEDS,
     "eval_seed_start": SEED,
-    "attacker_eval_seeds": Range(1),
-    "threads": Range(1),
+    "attacker_eval_seeds": EVAL_SEEDS,
+    "threads": THREADS,
 }
-"""Allowed ranges of the numeric arguments (sigma_max is EnvOptions' own rule)."""
+"""Allowed ranges of the numeric arguments (sigma_max also EnvOptions' own rule)."""
 
 MAY_CHANGE = ("rounds", "eval_seeds", "eval_seed_start", "threads")
 """What ``--resume`` may change: the number of rounds, evaluation, threads."""
 
 ROUND = re.compile(r"^round_(\d+)$")
 
+INTERRUPTED = "interrupted.json"
+"""A round folder's record of where an interrupt stopped it: ``{"phase": "defender",
+"checkpoint": ..., "phase_end": <steps>}`` or ``{"phase": "attacker"}``."""
+
 
 def validate(args: Args) -> None:
-    """A :class:`ConfigError` naming the first argument outside its allowed values."""
+    """A :class:`ConfigError` naming the first argument outside its allowed values (the
+    scenario and the env options built, the attackers only found: see :func:`check_models`)."""
     check_ranges(args, RULES)
+    check_seed_span("eval_seed_start", "eval_seeds", args)
     check_layers("net_arch", args.net_arch)
     check_rollout(args.n_steps, args.num_envs, args.batch_size)
-    env_mode(args.env, "Defender")
+    load_config(scenario(args))
     if args.policy not in POLICIES:
         raise ConfigError(f"--policy must be one of {list(POLICIES)}, got {args.policy!r}")
+    top = max(args.seed + 1000 * (args.rounds - 1) + 500 + args.num_envs - 1,
+              args.meta_seed_start + args.seed + 1000 * args.rounds + args.meta_seeds - 1)
+    if top not in SEED:
+        raise ConfigError(f"--seed {args.seed} with --rounds {args.rounds} and --meta-seed-start "
+                          f"{args.meta_seed_start}: the run's seeds (1000 more per round) would "
+                          f"reach {top}, past {SEED}")
     for label, given in args.attacker_models.items():
-        path = attacker_file(given)
-        if path is None:
+        if attacker_file(given) is None:
             raise ConfigError(f"--attacker-models: {label!r}: no attacker at {given!r} (a .zip, "
                               "a train/adversary.py run folder or the root of such folders)")
-        role = saved_options(path).get("role")
-        if role not in (None, "attacker"):
-            raise ConfigError(f"--attacker-models: {label!r}: {path} is a trained {role} model")
     env_options(args)
+
+
+def check_models(args: Args) -> None:
+    """A :class:`ConfigError` unless every ``--attacker-models`` model is a trained attacker
+    that loads and fits the scenario (:func:`rhpc_env.training.check_model`)."""
+    for label, given in args.attacker_models.items():
+        check_model(attacker_file(given), "attacker", [scenario(args)], env_options(args),
+                    f"--attacker-models: {label!r}")
 
 
 def attacker_file(given: str) -> Path | None:
@@ -330,10 +367,12 @@ def split(total: int, weights: list[int]) -> list[int]:
 
 def defender_phase(args: Args, model: PPO | None, stats: VecNormalize | None,
                    learned: dict[str, Path], weights: dict[str, float], seed: int,
-                   folder: Path, label: str) -> PPO:
-    """Train the defender for ``defender_steps`` env steps against the population, behind a
-    ``VecNormalize`` (observations and rewards) that carries ``stats`` (the running statistics
-    of the rounds before) on."""
+                   folder: Path, number: int, end: int | None = None) -> PPO:
+    """Train the defender of round ``number`` against the population until ``end`` env steps
+    (default: ``defender_steps`` more, in whole rollouts), behind a ``VecNormalize``
+    (observations and rewards) that carries ``stats`` (the running statistics of the rounds
+    before) on. An interrupt writes a checkpoint of the defender so far into the round's
+    ``checkpoints/`` and its :data:`INTERRUPTED` record, then raises :class:`Interrupted`."""
     env = VecNormalize(population_env(args, learned, weights, seed), gamma=args.gamma)
     if stats is not None:
         env.obs_rms, env.ret_rms = stats.obs_rms, stats.ret_rms
@@ -341,24 +380,51 @@ def defender_phase(args: Args, model: PPO | None, stats: VecNormalize | None,
         model = new_model(args, env, folder, seed)
     else:
         model.set_env(env)
-    model.learn(total_timesteps=args.defender_steps, reset_num_timesteps=False,
-                tb_log_name="defender", callback=ProgressBar(label))
+    if end is None:
+        end = planned_timesteps(model.num_timesteps, model.num_timesteps + args.defender_steps,
+                                args.n_steps * args.num_envs)
+    here = round_folder(folder, number)
+    bar, checkpoint = ProgressBar(f"round {number} defender"), AtomicCheckpoint(
+        here / "checkpoints", None)
+    try:
+        with StopOnSignal() as stop:
+            model.learn(total_timesteps=end - model.num_timesteps, reset_num_timesteps=False,
+                        tb_log_name="defender", callback=[bar, checkpoint, stop])
+    except KeyboardInterrupt as err:
+        bar.close()
+        path = checkpoint.save_learned()
+        atomic_write_json(here / INTERRUPTED, {"phase": "defender", "phase_end": end,
+                                               "checkpoint": str(path.relative_to(here))})
+        raise Interrupted.of(err, f"interrupted in round {number}'s defender phase at "
+                                  f"{model.num_timesteps:,} steps; checkpoint written to {path}; "
+                                  f"continue with --resume") from None
     return model
 
 
-
-
-def attacker_phase(args: Args, defender_path: Path, folder: Path, seed: int) -> Path:
-    """A fresh best response to the frozen defender, trained by ``train/adversary.py`` into
-    ``folder/attacker/``; returns its model."""
-    run = folder / "attacker"
-    argv = ["--env", attacker_scenario(args), "--defender", "rhpc-tuned",
+def attacker_argv(args: Args, defender_path: Path, here: Path, seed: int) -> list[str]:
+    """``train/adversary.py``'s command line for the best response in the round folder
+    ``here``."""
+    return ["--env", attacker_scenario(args), "--defender", "rhpc-tuned",
             "--defender-model", str(defender_path), "--seed", str(seed),
             "--total-timesteps", str(args.attacker_steps), "--num-envs", str(args.num_envs),
             "--n-steps", str(args.n_steps), "--batch-size", str(args.batch_size),
             "--n-epochs", str(args.n_epochs), "--eval-seeds", str(args.attacker_eval_seeds),
-            "--threads", str(args.threads), "--out", str(folder), "--run-name", "attacker"]
-    code = load_script(ROOT / "train" / "adversary.py").main(argv)
+            "--threads", str(args.threads), "--out", str(here), "--run-name", "attacker"]
+
+
+def attacker_phase(args: Args, defender_path: Path, here: Path, seed: int, number: int) -> Path:
+    """A fresh best response to the frozen defender, trained by ``train/adversary.py`` into
+    ``here/attacker/`` (continuing the one an interrupt stopped); returns its model. An
+    interrupt records the phase in :data:`INTERRUPTED` and raises :class:`Interrupted`."""
+    adversary = load_script(ROOT / "train" / "adversary.py")
+    run = here / "attacker"
+    argv = attacker_argv(args, defender_path, here, seed) + adversary.resume_flags(run)
+    try:
+        code = adversary.main(argv)
+    except KeyboardInterrupt as err:
+        atomic_write_json(here / INTERRUPTED, {"phase": "attacker"})
+        inner = err if isinstance(err, Interrupted) else Interrupted()
+        raise Interrupted.of(err, f"round {number}'s attacker phase: {inner}") from None
     if code != 0 or not (run / "model.zip").is_file():
         raise RunError(f"the attacker phase in {run} did not finish (exit {code})")
     return run / "model.zip"
@@ -383,7 +449,8 @@ def save_defender(args: Args, path: Path, defender: PPO) -> None:
     options beside it, atomically."""
     atomic_save_model(defender, path)
     atomic_save_normalization(defender.get_vec_normalize_env(), path)
-    save_options(path, env_options(args), role="defender")
+    with writing(options_path(path)):
+        save_options(path, env_options(args), role="defender")
 
 
 def save_state(folder: Path, r: int, defender: PPO, attacker_path: Path) -> None:
@@ -394,23 +461,66 @@ def save_state(folder: Path, r: int, defender: PPO, attacker_path: Path) -> None
             "total_timesteps"])})
 
 
-def resumed(folder: Path) -> tuple[int, PPO, VecNormalize]:
+def load_defender(path: Path, folder: Path) -> tuple[PPO, VecNormalize]:
+    """A saved defender (of the run in ``folder``) and its normalization statistics."""
+    defender = PPO.load(path, device="cpu", tensorboard_log=str(folder / "tb"))
+    with open(vecnormalize_path(path), "rb") as f:
+        stats = pickle.load(f)  # a VecNormalize without its env (SB3's own format)
+    return defender, stats
+
+
+def resumed(folder: Path) -> tuple[int, PPO | None, VecNormalize | None]:
     """(rounds done, defender, its normalization statistics) of the newest round whose
-    defender, statistics and attacker all load."""
+    defender, statistics and attacker all load; (0, None, None) for a run that an interrupt
+    stopped in its first round (:func:`stopped_round` continues it)."""
     note_unreadable(folder / "state.json")
 
     def load(path: Path) -> tuple[int, PPO, VecNormalize]:
         PPO.load(path / "attacker" / "model.zip", device="cpu")  # the round's attacker loads
-        defender = PPO.load(path / "defender.zip", device="cpu",
-                            tensorboard_log=str(folder / "tb"))
-        with open(vecnormalize_path(path / "defender.zip"), "rb") as f:
-            stats = pickle.load(f)  # a VecNormalize without its env (SB3's own format)
+        defender, stats = load_defender(path / "defender.zip", folder)
         return int(ROUND.match(path.name)[1]), defender, stats
 
-    (done, defender, stats), _ = load_newest(rounds(folder), load,
-                                             f"finished round in {folder / 'rounds'}")
+    try:
+        (done, defender, stats), _ = load_newest(rounds(folder), load,
+                                                 f"finished round in {folder / 'rounds'}")
+    except RunError:
+        if not (round_folder(folder, 1) / INTERRUPTED).is_file():
+            raise
+        return 0, None, None
     print(f"resuming after round {done}")
     return done, defender, stats
+
+
+@dataclass
+class Stopped:
+    """Where an interrupt stopped a round: its phase, its opponent weights, the defender to go
+    on with (the defender phase's checkpoint, or the round's defender) and, in the defender
+    phase, the step count the phase ends at."""
+
+    phase: str
+    meta: dict[str, dict[str, float]]
+    defender: PPO
+    stats: VecNormalize
+    end: int | None
+
+
+def stopped_round(folder: Path, number: int) -> Stopped | None:
+    """Where an interrupt stopped round ``number`` (its :data:`INTERRUPTED` record); None when
+    none did, or when what it needs does not load (said so: the round is redone whole)."""
+    here = round_folder(folder, number)
+    record = here / INTERRUPTED
+    if not record.is_file():
+        return None
+    try:
+        stop = json.loads(record.read_text())
+        phase = stop["phase"]
+        saved = here / (stop["checkpoint"] if phase == "defender" else "defender.zip")
+        defender, stats = load_defender(saved, folder)
+        return Stopped(phase, read_meta(folder, number), defender, stats,
+                       stop["phase_end"] if phase == "defender" else None)
+    except Exception as err:  # a torn record, checkpoint or meta.json: redo the round
+        print(f"{record}: cannot continue round {number} ({type(err).__name__}: {err})")
+        return None
 
 
 def last_defender(folder: Path, r: int) -> Path | None:
@@ -511,36 +621,31 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     try:
         args, folder = open_run(args, explicit_flags(Args, argv),
-                                default_run_name(args.env, args.seed), MAY_CHANGE)
+                                default_run_name(args.env, args.seed), MAY_CHANGE, "defender")
         validate(args)
+        check_models(args)
+        run = claim_run(args, folder, "defender")
+    except (RunError, ConfigError, NotWritableError) as err:
+        fail(err)
+    with run:
+        return train_and_report(run, start)
+
+
+def train_and_report(run: Run, start: float) -> int:
+    """Play the rounds (continuing where a resumed run stopped), select the run's defender and
+    write the report, in the run's claimed folder."""
+    args, folder = run.args, run.folder
+    try:
         done, defender, stats = resumed(folder) if args.resume else (0, None, None)
-    except (RunError, ConfigError) as err:
+    except RunError as err:
         fail(err)
     torch.set_num_threads(args.threads)
-    begin_run(args, folder)
+    begin_run(run)
     print(f"run folder {folder}")
-    announce_compile()
     try:
         for r in range(done, args.rounds):
-            seed = args.seed + 1000 * r
-            here = round_folder(folder, r + 1)
-            if here.exists():  # a round a killed run left unfinished is redone whole
-                print(f"redoing round {r + 1}: removing the unfinished {here}")
-                shutil.rmtree(here)
-            learned = population(args, folder, r)
-            meta = meta_strategy(args, last_defender(folder, r), learned,
-                                 read_meta(folder, r), seed)
-            atomic_write_json(here / "meta.json", meta)
-            print(f"round {r + 1} opponent weights: "
-                  + ", ".join(f"{k} {v['weight']:.2f}" for k, v in meta.items()))
-            defender = defender_phase(args, defender, stats, learned,
-                                      {k: v["weight"] for k, v in meta.items()}, seed, folder,
-                                      f"round {r + 1} defender")
-            stats = defender.get_vec_normalize_env()
-            save_defender(args, here / "defender.zip", defender)
-            attacker = attacker_phase(args, here / "defender.zip", here, seed + 500)
-            torch.set_num_threads(args.threads)
-            save_state(folder, r + 1, defender, attacker)
+            defender, stats = play_round(args, folder, r, defender, stats,
+                                         stopped_round(folder, r + 1) if r == done else None)
     except RunError as err:
         fail(err)
     total = max(done, args.rounds)
@@ -571,5 +676,39 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def play_round(args: Args, folder: Path, r: int, defender: PPO | None,
+               stats: VecNormalize | None, stopped: Stopped | None
+               ) -> tuple[PPO, VecNormalize]:
+    """Round ``r + 1``: its meta-strategy, the defender phase, the attacker phase, then
+    ``state.json``; from where an interrupt ``stopped`` it, or whole (an unfinished round
+    folder is removed first). Returns the round's defender and its statistics."""
+    seed = args.seed + 1000 * r
+    here = round_folder(folder, r + 1)
+    learned = population(args, folder, r)
+    if stopped is not None:
+        print(f"continuing round {r + 1} in its {stopped.phase} phase")
+        meta = stopped.meta
+        defender, stats = stopped.defender, stopped.stats
+    else:
+        if here.exists():  # a round a killed run left unfinished is redone whole
+            print(f"redoing round {r + 1}: removing the unfinished {here}")
+            shutil.rmtree(here)
+        meta = meta_strategy(args, last_defender(folder, r), learned, read_meta(folder, r), seed)
+        atomic_write_json(here / "meta.json", meta)
+    print(f"round {r + 1} opponent weights: "
+          + ", ".join(f"{k} {v['weight']:.2f}" for k, v in meta.items()))
+    if stopped is None or stopped.phase == "defender":
+        defender = defender_phase(args, defender, stats, learned,
+                                  {k: v["weight"] for k, v in meta.items()}, seed, folder, r + 1,
+                                  stopped.end if stopped else None)
+        stats = defender.get_vec_normalize_env()
+        save_defender(args, here / "defender.zip", defender)
+    attacker = attacker_phase(args, here / "defender.zip", here, seed + 500, r + 1)
+    torch.set_num_threads(args.threads)
+    save_state(folder, r + 1, defender, attacker)
+    (here / INTERRUPTED).unlink(missing_ok=True)
+    return defender, stats
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_script(main))

@@ -68,20 +68,19 @@ from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.evaluation import (  # noqa: E402
     DEFENDERS,
     Matchup,
-    check_model_fits,
     evaluate,
     matchup_core,
-    model_sidecars,
     options_path,
     saved_options,
     summarise,
 )
-from rhpc_env.policies.loader import load_sb3_policy, normalizer_path  # noqa: E402
+from rhpc_env.policies.loader import normalizer_path  # noqa: E402
 from rhpc_env.training import (  # noqa: E402
     SEED,
     Range,
     RunError,
     check_choices,
+    check_model,
     check_ranges,
     fail,
     flag,
@@ -230,36 +229,15 @@ def resolve_models(args: Args) -> Args:
     return dataclasses.replace(args, **resolved)
 
 
-def check_model(name: str, label: str, path: str, args: Args) -> None:
-    """A :class:`ConfigError` unless the model ``label`` of ``--<name>`` can play its role in
-    every mode: SB3 loads it without an env, its sidecar files (``model_sidecars``) lie beside
-    it, and it plays that role (its recorded one) in spaces of the size the cells give it."""
-    role = name.split("_")[0]
-    where = f"{flag(name)}: {label!r}"
-    try:
-        policy = load_sb3_policy(path)
-    except Exception as err:  # what zipfile, SB3 or torch raise for a file that is no model
-        raise ConfigError(f"{where}: {path} is not an SB3 model that loads "
-                          f"({type(err).__name__}: {err})") from None
-    missing = [p.name for p in model_sidecars(path) if not p.is_file()]
-    if missing:
-        raise ConfigError(f"{where}: {path} has no {' or '.join(missing)} beside it (its env "
-                          "options and observation statistics, which the training scripts "
-                          "write with the model: copy them along)")
-    for mode in args.modes:
-        matchup = Matchup(mode, "rhpc", "none", **{f"{role}_model": path})
-        core = matchup_core(matchup, 1, env_options(args), args.episode_steps)
-        try:
-            check_model_fits(policy, core, role, path)
-        except ValueError as err:
-            raise ConfigError(f"{where}: {err}") from None
-
-
 def check_models(args: Args) -> None:
-    """:func:`check_model` on every model of ``--attacker-models`` and ``--defender-models``."""
+    """:func:`rhpc_env.training.check_model` on every model of ``--attacker-models`` and
+    ``--defender-models``, in every mode of the matrix: SB3 loads it without an env, its
+    sidecar files lie beside it, and it plays its role in spaces of the size the cells give
+    it."""
     for name in MODEL_FILES:
         for label, path in getattr(args, name).items():
-            check_model(name, label, path, args)
+            check_model(Path(path), name.split("_")[0], args.modes, env_options(args),
+                        f"{flag(name)}: {label!r}", args.episode_steps)
 
 
 def cells(args: Args) -> list[Matchup]:

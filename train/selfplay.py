@@ -36,7 +36,9 @@ continues after the newest phase that restores (a damaged one is skipped, and sa
 the arguments in the run's ``args.json``; of the flags given with it only those in
 ``MAY_CHANGE`` may differ from the run's (a larger ``--phases`` extends it; ``--address`` and
 ``--num-env-runners`` may move it to a cluster). A resumed run has the phase's weights,
-optimizer states and observation statistics; its random streams are new ones.
+optimizer states and observation statistics; its random streams are new ones. ``--overwrite``
+replaces only a run folder of this script (its ``.rhpc-run.json``), and a running run's folder
+(locked: its ``.rhpc-run.lock``) is neither shared, resumed nor overwritten.
 
 The report gives, per phase, the mean episode reward of each role over the episodes that phase
 completed, then the final policies (deterministic: the Gaussian's mean) on held-out seeds: the
@@ -77,14 +79,21 @@ from rhpc_env.config import ConfigError, load_config  # noqa: E402
 from rhpc_env.envs.registration import PETTINGZOO_IDS  # noqa: E402
 from rhpc_env.training import (  # noqa: E402
     MAX_NUM_ENVS,
+    SCALE,
     SEED,
+    THREADS,
+    WEIGHT,
+    NotWritableError,
     Range,
+    Run,
     RunError,
     atomic_write_bytes,
     atomic_write_json,
     begin_run,
     check_layers,
     check_ranges,
+    check_seed_span,
+    claim_run,
     default_run_name,
     explicit_flags,
     fail,
@@ -161,12 +170,17 @@ RULES = {
     "vf_clip_param": Range(0, lo_open=True),
     "seed": SEED,
     "episode_steps": Range(1, 1_000_000),
-    "eval_seeds": Range(0),
+    "phi_max": SCALE,
+    "lambda_alarm": WEIGHT,
+    "energy_cost": WEIGHT,
+    "sigma_max": SCALE,
+    "eval_seeds": (Range(0), Range(hi=MAX_NUM_ENVS)),
     "eval_seed_start": SEED,
-    "threads": Range(1),
+    "threads": THREADS,
     "scaling_steps": Range(1),
 }
-"""Allowed ranges of the numeric arguments (the env options are EnvOptions' own rules)."""
+"""Allowed ranges of the numeric arguments (the env options are also EnvOptions' own
+rules)."""
 
 MAY_CHANGE = ("phases", "eval_seeds", "eval_seed_start", "threads", "num_env_runners",
               "address", "num_cpus")
@@ -182,6 +196,8 @@ PHASE = re.compile(r"^phase_(\d+)$")
 def validate(args: Args) -> None:
     """A :class:`ConfigError` naming the first argument outside its allowed values."""
     check_ranges(args, RULES)
+    if args.eval_seeds:
+        check_seed_span("eval_seed_start", "eval_seeds", args)
     check_layers("net_arch", args.net_arch)
     if args.minibatch_size > args.train_batch_size:
         raise ConfigError(f"--minibatch-size must be in [1, --train-batch-size = "
@@ -800,7 +816,7 @@ def main(argv: list[str] | None = None) -> int:
     start = time.perf_counter()
     try:
         args, folder = open_run(args, explicit_flags(Args, argv),
-                                default_run_name(args.env, args.seed), MAY_CHANGE)
+                                default_run_name(args.env, args.seed), MAY_CHANGE, "selfplay")
         validate(args)
         if args.resume and not phase_folders(folder):
             raise RunError(f"cannot resume: no phase checkpoint in {folder / 'phases'} (the run "
@@ -810,9 +826,21 @@ def main(argv: list[str] | None = None) -> int:
     except (RunError, ConfigError) as err:
         fail(err)
     require_ray()
+    try:
+        run = claim_run(args, folder, "selfplay")
+    except (RunError, NotWritableError) as err:
+        fail(err)
+    with run:
+        return train_and_report(run, start)
+
+
+def train_and_report(run: Run, start: float) -> int:
+    """Train the phases (after the last one a resumed run saved), evaluate the final policies
+    and write the report, in the run's claimed folder."""
     import ray
     import torch
 
+    args, folder = run.args, run.folder
     torch.set_num_threads(args.threads)
     init_ray(args, args.num_env_runners)
     algo = algo_config(args).build_algo()
@@ -824,7 +852,7 @@ def main(argv: list[str] | None = None) -> int:
                 fail(err)  # the finally below stops the algorithm and ray first
         else:
             done, history, initial = 0, [], digests(algo)
-        begin_run(args, folder)
+        begin_run(run)
         remove_stale_phase_folders(folder)
         print(f"run folder {folder}; env runner processes {runner_pids(algo)} (driver "
               f"{os.getpid()})", flush=True)
