@@ -256,6 +256,7 @@ def test_resume_when_no_checkpoint_loads_refuses_and_deletes_nothing(finished, t
     assert snapshot(root) == before
 
 
+@pytest.mark.slow  # ~140 s; .ci/run runs it after the default suite
 def test_defender_resumes_after_round_one_with_a_truncated_state_json(tmp_path, capsys):
     root = tmp_path / "def"
     run(defender, "--rounds", 1, "--defender-steps", 128, "--attacker-steps", 128,
@@ -467,6 +468,7 @@ def test_a_signal_writes_a_checkpoint_and_one_line(sig, status, tmp_path, capsys
         assert rep["total_timesteps"] == steps + 128
 
 
+@pytest.mark.slow  # ~30 s; .ci/run runs it after the default suite
 def test_defender_continues_an_interrupted_round_in_its_phase(tmp_path, monkeypatch, capsys):
     root = tmp_path / "def"
     here = root / "d" / "rounds" / "round_001"
