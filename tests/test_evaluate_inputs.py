@@ -5,10 +5,8 @@ models are tiny PPOs (an untrained 4-unit net) saved with their sidecar files th
 training scripts' own helpers; the cells run one seed of short episodes.
 """
 
-import importlib.util
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +14,7 @@ import pytest
 import torch
 
 from rhpc_env.evaluation import options_path
+from rhpc_env.training import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 ATTACK_STEPS = "205"  # the attack starts at t = 2 s, step 200: five attacked steps
@@ -23,10 +22,8 @@ BASE = ["--seeds", "1", "--modes", '["islanded"]', "--defenders", '["rhpc"]']
 
 
 def script(name):
-    spec = importlib.util.spec_from_file_location(f"train_{name}", ROOT / "train" / f"{name}.py")
-    module = sys.modules[spec.name] = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """``train/<name>.py`` as the module the scripts themselves load (``training.load_script``)."""
+    return load_script(ROOT / "train" / f"{name}.py")
 
 
 evaluate = script("evaluate")

@@ -8,7 +8,6 @@ subprocesses (the SIGKILL resume test is in test_train_scripts.py).
 
 import errno
 import fcntl
-import importlib.util
 import json
 import os
 import re
@@ -26,7 +25,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from rhpc_env.training import ProgressBar, run_script
+from rhpc_env.training import ProgressBar, load_script, run_script
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY_PPO = ["--num-envs", "2", "--n-steps", "64", "--batch-size", "64", "--eval-seeds", "1",
@@ -35,11 +34,9 @@ FINISHED_STEPS = 512  # 4 rollouts of 128; checkpoints kept at 384 and 512
 
 
 def script(name):
-    """``train/<name>.py`` as a module (its ``main(argv)`` runs the script in-process)."""
-    spec = importlib.util.spec_from_file_location(f"train_{name}", ROOT / "train" / f"{name}.py")
-    module = sys.modules[spec.name] = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """``train/<name>.py`` as the module the scripts themselves load (``training.load_script``;
+    its ``main(argv)`` runs the script in-process)."""
+    return load_script(ROOT / "train" / f"{name}.py")
 
 
 adversary, defender, evaluate = script("adversary"), script("defender"), script("evaluate")
