@@ -34,7 +34,7 @@ looping over (member, receiver, sender): the channel (:func:`_deliver`, :func:`_
 call when there is no scripted attack), the predictor, attention (with its softmax), detectors,
 protocol, outputs, power flow and the bookkeeping of step 5 (:func:`_advance`, which also runs
 the reference update and the activation flags). Per-call numpy overhead, not arithmetic, was
-the cost at small batches (``python -m rhpc_env.bench core``).
+the cost at small batches (``python -m rhpc_env.lab.bench core``).
 """
 
 from __future__ import annotations

@@ -172,13 +172,13 @@ from types import SimpleNamespace
 
 import numpy as np
 
-import rhpc_env, rhpc_env.evaluation, rhpc_env.policies.features, rhpc_env.training
-from rhpc_env.evaluation import Matchup, evaluate
+import rhpc_env, rhpc_env.lab.evaluation, rhpc_env.policies.features, rhpc_env.lab.training
+from rhpc_env.lab.evaluation import Matchup, evaluate
 
 out = evaluate(Matchup("islanded", "rhpc", "bias"), [0, 1], episode_steps=205)
 stats = SimpleNamespace(obs_rms=SimpleNamespace(mean=np.zeros(2), var=np.ones(2)), clip_obs=10.0,
                         epsilon=1e-8, save=lambda path: open(path, "wb").close())
-rhpc_env.training.atomic_save_normalization(stats, rhpc_env.training.Path("m.zip"))
+rhpc_env.lab.training.atomic_save_normalization(stats, rhpc_env.lab.training.Path("m.zip"))
 print(json.dumps({"damage": out["damage"].tolist(), "agents": "agents" in sys.modules}))
 """
 

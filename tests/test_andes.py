@@ -2,7 +2,7 @@
 
 Run with ``python -m pytest -m slow tests/test_andes.py`` in a venv that has ANDES
 (``pip install rhpc-env[andes]``; measured with andes 2.0.0); skipped without it. The cases and
-runs are rhpc_env/grid/andes_case.py's (shared with ``python -m rhpc_env.bench env``); the one
+runs are rhpc_env/lab/andes_case.py's (shared with ``python -m rhpc_env.lab.bench env``); the one
 test here that is not slow (test_bench_without_andes) checks the bench without ANDES.
 
 The mapping. With n_q = 0 (constant |E|) a GFM of ours is ANDES's classical machine GENCLS.
@@ -63,7 +63,7 @@ at constant power, 0.0992 / 0.0974, total 0.1967, also 0.245 s after the step. T
 ``andes.System(config={...})`` applies only the ``System`` section, so ``PQ`` and ``TDS`` settings
 passed that way are silently dropped (tstep stays 1/30 s, loads stay impedance), and altering
 ``PQ.p0`` in a TDS does nothing (the TDS uses the constant ``Ppf``; under p2z = 1 not even that).
-The builder sets the configs on the models (rhpc_env/grid/andes_case.py).
+The builder sets the configs on the models (rhpc_env/lab/andes_case.py).
 """
 
 import dataclasses
@@ -75,11 +75,11 @@ import pandapower as pp
 import pytest
 from scipy.interpolate import CubicSpline
 
-from rhpc_env import bench
 from rhpc_env.config import DGConfig, load_config
-from rhpc_env.grid import andes_case as ac
 from rhpc_env.grid import powerflow
-from rhpc_env.grid.andes_case import H_S, STEP_MW, T_END_S, T_STEP_S, Case
+from rhpc_env.lab import andes_case as ac
+from rhpc_env.lab import bench
+from rhpc_env.lab.andes_case import H_S, STEP_MW, T_END_S, T_STEP_S, Case
 
 REL_F, REL_P = 2.5e-3, 5e-4  # asserted bounds, fractions of the peak deviation (docstring)
 HAVE_ANDES = importlib.util.find_spec("andes") is not None

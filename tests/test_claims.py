@@ -5,7 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rhpc_env import sim, studies
+from rhpc_env import sim
+from rhpc_env.lab import studies
 
 SEEDS = [0, 1, 2]
 PHYSICS = ["dynamic", "quasi_static"]

@@ -15,7 +15,7 @@ from rhpc_env.grid import dynamics as dyn
 from rhpc_env.grid.dispatch import dispatch
 from rhpc_env.grid.network import gfm_source_net, write_gfm_source_row
 from rhpc_env.grid.powerflow import build_feeder, solve
-from rhpc_env.grid.reference import random_operating_points
+from rhpc_env.lab.pandapower_reference import random_operating_points
 
 MODES = ["grid_connected", "islanded"]
 STEP_MW = 0.2  # the load step of the transient tests, spread over the load buses by base share

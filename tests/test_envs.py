@@ -625,7 +625,7 @@ def test_attacker_needs_a_step_inside_the_episode():
     """fdi.start_s must fall before the last step for a learning attacker (else its reward is
     always 0); a scripted-attack defender env only warns; evaluation with no attack is fine."""
     from rhpc_env.config import ConfigError
-    from rhpc_env.evaluation import Matchup, evaluate
+    from rhpc_env.lab.evaluation import Matchup, evaluate
 
     with pytest.raises(ConfigError, match=r"fdi.start_s = 2 s is step 200, past the episode's "
                                           r"last step 59 \(episode_steps = 60"):

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from rhpc_env.evaluation import options_path
-from rhpc_env.training import load_script
+from rhpc_env.lab.evaluation import options_path
+from rhpc_env.lab.training import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 ATTACK_STEPS = "205"  # the attack starts at t = 2 s, step 200: five attacked steps
@@ -43,8 +43,8 @@ def tiny_model(path: Path, role: str) -> Path:
 
     from rhpc_env.envs.core import EnvOptions
     from rhpc_env.envs.vector import RHPCVecEnv
-    from rhpc_env.evaluation import save_options
-    from rhpc_env.training import atomic_save_model, atomic_save_normalization
+    from rhpc_env.lab.evaluation import save_options
+    from rhpc_env.lab.training import atomic_save_model, atomic_save_normalization
 
     venv = VecNormalize(RHPCVecEnv(1, "islanded", role=role, infos="minimal"))
     model = PPO("MlpPolicy", venv, n_steps=8, batch_size=8, device="cpu",
@@ -143,7 +143,7 @@ def test_unwritable_out_is_refused_before_any_cell(where, tmp_path, capsys):
 
 
 def fake_evaluate(calls, fail_at=None):
-    """A stand-in for rhpc_env.evaluation.evaluate that counts its cells and fails at the
+    """A stand-in for rhpc_env.lab.evaluation.evaluate that counts its cells and fails at the
     ``fail_at``-th (1-based)."""
 
     def run(matchup, seeds, options, episode_steps):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from rhpc_env.grid.powerflow import build_feeder, solve
-from rhpc_env.grid.reference import compare_with_pandapower, random_operating_points
+from rhpc_env.lab.pandapower_reference import compare_with_pandapower, random_operating_points
 
 N_POINTS = 200
 

@@ -209,7 +209,7 @@ def full_knowledge_attacker(tmp_path_factory):
     from stable_baselines3 import PPO
 
     from rhpc_env.envs.vector import RHPCVecEnv
-    from rhpc_env.evaluation import save_options
+    from rhpc_env.lab.evaluation import save_options
 
     opts = EnvOptions(knowledge="full")
     venv = RHPCVecEnv(1, "islanded", role="attacker", infos="minimal", knowledge="full")
@@ -221,7 +221,7 @@ def full_knowledge_attacker(tmp_path_factory):
 
 def test_model_of_another_observation_size_names_both_sizes(full_knowledge_attacker):
     from agents import load_sb3_policy
-    from rhpc_env.evaluation import Matchup, check_model_fits, evaluate
+    from rhpc_env.lab.evaluation import Matchup, check_model_fits, evaluate
 
     core = RHPCCore("islanded", 1)
     full = RHPCCore("islanded", 1, options=EnvOptions(knowledge="full"))
@@ -240,7 +240,7 @@ def test_model_of_another_observation_size_names_both_sizes(full_knowledge_attac
 
 
 def test_attacker_model_as_defender_is_refused(full_knowledge_attacker):
-    from rhpc_env.evaluation import Matchup, evaluate
+    from rhpc_env.lab.evaluation import Matchup, evaluate
 
     with pytest.raises(ValueError, match="is a trained attacker model; it cannot play the "
                                          "defender"):

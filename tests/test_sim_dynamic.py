@@ -9,10 +9,11 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 
 import rhpc_env
-from rhpc_env import sim, studies
+from rhpc_env import sim
 from rhpc_env.config import ConfigError, load_config, read_yaml, resolve_path, scenario_from_dict
 from rhpc_env.envs.single import AttackerEnv
 from rhpc_env.grid.powerflow import solve
+from rhpc_env.lab import studies
 
 MODES = ["grid_connected", "islanded"]
 GRID_KEYS = {"freq_hz", "delta_rad", "p_cmd_mw", "q_cmd_mvar", "current_limited"}

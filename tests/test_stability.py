@@ -1,6 +1,6 @@
-"""The paper's stability guarantee on its own runs (rhpc_env.stability): Lemma 2, Theorem 1.
+"""The paper's stability guarantee on its own runs (rhpc_env.lab.stability): Lemma 2, Theorem 1.
 
-What is asserted, and why (see the module docstring of rhpc_env.stability for the algebra):
+What is asserted, and why (see the module docstring of rhpc_env.lab.stability for the algebra):
 
 * the split E_ess(k+1) = P(k+1) M_ess(k) E_ess(k) + Delta(k) is exact (< 1e-12) and the recorded
   setpoints equal eqs. ctrl_gfl / ctrl_gfm recomputed from the recorded inputs; a wrong c or a
@@ -33,9 +33,9 @@ import json
 import numpy as np
 import pytest
 
-from rhpc_env import stability as st
 from rhpc_env.config import packaged_names
-from rhpc_env.studies import case_study_config
+from rhpc_env.lab import stability as st
+from rhpc_env.lab.studies import case_study_config
 
 SEEDS = list(range(5))
 CASES = [(m, p) for m in ("grid_connected", "islanded") for p in ("rhpc", "traditional")]
@@ -270,7 +270,7 @@ def test_learned_attacker_is_recorded_and_checked(tmp_path):
     from rhpc_env.config import load_config
     from rhpc_env.envs.core import EnvOptions
     from rhpc_env.envs.vector import RHPCVecEnv
-    from rhpc_env.evaluation import save_options
+    from rhpc_env.lab.evaluation import save_options
 
     opts = EnvOptions(knowledge="full", injection_form="rate", phi_max=0.02)
     venv = RHPCVecEnv(1, "islanded", role="attacker", infos="minimal", knowledge="full",

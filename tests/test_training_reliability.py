@@ -25,7 +25,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from rhpc_env.training import ProgressBar, load_script, run_script
+from rhpc_env.lab.training import ProgressBar, load_script, run_script
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY_PPO = ["--num-envs", "2", "--n-steps", "64", "--batch-size", "64", "--eval-seeds", "1",

@@ -126,7 +126,7 @@ CHECK_SCRIPT = textwrap.dedent(
         str(getattr(m, "__file__", None)) for name, m in list(sys.modules.items())
         if name.split(".")[0] in ("rhpc_env", "agents") and getattr(m, "__file__", None)
     )
-    bench = subprocess.run([sys.executable, "-m", "rhpc_env.bench", "env", "--help"],
+    bench = subprocess.run([sys.executable, "-m", "rhpc_env.lab.bench", "env", "--help"],
                            capture_output=True, text=True)
     out["bench_rc"], out["bench_err"] = bench.returncode, bench.stderr[-2000:]
     print("RESULT " + json.dumps(out))

@@ -9,7 +9,7 @@
 
 Stable-Baselines3 PPO on the batched vector env of the attacker's view (``RHPC-Islanded-v0`` by
 default: the paper's RHPC defender with its fixed sigma inside; ``--defender`` puts another one
-inside, a protocol of ``rhpc_env.evaluation.DEFENDERS`` or a trained defender, which makes the
+inside, a protocol of ``rhpc_env.lab.evaluation.DEFENDERS`` or a trained defender, which makes the
 run a best response to that defender, see ``train/exploit.py``). The attacker's reward is its
 damage against the attack-free twin minus a penalty per detector alarm on its links minus an
 energy cost (see ``rhpc_env.envs.parallel.RHPCParallelEnv``).
@@ -71,7 +71,7 @@ from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.envs.opponent import OpponentVecEnv  # noqa: E402
 from rhpc_env.envs.vector import RHPCVecEnv  # noqa: E402
-from rhpc_env.evaluation import (  # noqa: E402
+from rhpc_env.lab.evaluation import (  # noqa: E402
     DEFENDERS,
     Matchup,
     defender_config,
@@ -82,7 +82,7 @@ from rhpc_env.evaluation import (  # noqa: E402
     save_options,
     summarise,
 )
-from rhpc_env.training import (  # noqa: E402
+from rhpc_env.lab.training import (  # noqa: E402
     EVAL_SEEDS,
     MAX_NUM_ENVS,
     SCALE,
@@ -222,7 +222,7 @@ def validate(args: Args) -> None:
 
 def check_models(args: Args) -> None:
     """A :class:`ConfigError` unless ``--defender-model`` (if given) is a trained defender that
-    loads and fits the scenario (:func:`rhpc_env.training.check_model`)."""
+    loads and fits the scenario (:func:`rhpc_env.lab.training.check_model`)."""
     if args.defender_model is not None:
         check_model(Path(args.defender_model), "defender", [scenario(args)], env_options(args),
                     "--defender-model")

@@ -79,7 +79,7 @@ from rhpc_env.config import ConfigError, load_config  # noqa: E402
 from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
 from rhpc_env.envs.opponent import ConcatVecEnv, OpponentVecEnv  # noqa: E402
-from rhpc_env.evaluation import (  # noqa: E402
+from rhpc_env.lab.evaluation import (  # noqa: E402
     Matchup,
     evaluate,
     model_options,
@@ -88,7 +88,7 @@ from rhpc_env.evaluation import (  # noqa: E402
     save_options,
     summarise,
 )
-from rhpc_env.training import (  # noqa: E402
+from rhpc_env.lab.training import (  # noqa: E402
     EVAL_SEEDS,
     MAX_NUM_ENVS,
     SCALE,
@@ -231,7 +231,7 @@ def validate(args: Args) -> None:
 
 def check_models(args: Args) -> None:
     """A :class:`ConfigError` unless every ``--attacker-models`` model is a trained attacker
-    that loads and fits the scenario (:func:`rhpc_env.training.check_model`)."""
+    that loads and fits the scenario (:func:`rhpc_env.lab.training.check_model`)."""
     for label, given in args.attacker_models.items():
         check_model(attacker_file(given), "attacker", [scenario(args)], env_options(args),
                     f"--attacker-models: {label!r}")

@@ -8,9 +8,9 @@
 Defenders: RHPC with the paper's sigma, RHPC RL-tuned (when a model is given), RHPC without
 attention, traditional, W-MSR, median. Attackers: none, each scripted attack of configs/attacks
 (through the attacker's action space), each learned model given. For each cell, over ``--seeds``
-held-out seeds on the batched env (``rhpc_env.evaluation.evaluate``): the defender's episodic
+held-out seeds on the batched env (``rhpc_env.lab.evaluation.evaluate``): the defender's episodic
 reward, the damage against the attack-free twin and the alarm rate, each as its mean with the
-bootstrap 95 % interval of the mean (``rhpc_env.evaluation.bootstrap_ci``) and its median.
+bootstrap 95 % interval of the mean (``rhpc_env.lab.evaluation.bootstrap_ci``) and its median.
 ``--exploit`` (an ``exploit.json`` of ``train/exploit.py``) adds an exploitability column to its
 mode's table: the damage of a best-response attacker trained against each defender it covers
 (matched by label: ``rhpc``, ``wmsr``, ..., ``rhpc-tuned:<label>``). Writes ``matrix.md``,
@@ -65,7 +65,7 @@ from rhpc_env.atomic import (  # noqa: E402
 from rhpc_env.config import ConfigError  # noqa: E402
 from rhpc_env.cyber.attacks import list_attacks  # noqa: E402
 from rhpc_env.envs.core import EnvOptions  # noqa: E402
-from rhpc_env.evaluation import (  # noqa: E402
+from rhpc_env.lab.evaluation import (  # noqa: E402
     DEFENDERS,
     Matchup,
     evaluate,
@@ -74,8 +74,7 @@ from rhpc_env.evaluation import (  # noqa: E402
     saved_options,
     summarise,
 )
-from rhpc_env.policies.loader import normalizer_path  # noqa: E402
-from rhpc_env.training import (  # noqa: E402
+from rhpc_env.lab.training import (  # noqa: E402
     SEED,
     Range,
     RunError,
@@ -88,6 +87,7 @@ from rhpc_env.training import (  # noqa: E402
     model_file,
     parse_args,
 )
+from rhpc_env.policies.loader import normalizer_path  # noqa: E402
 
 METRICS = ("defender_return", "damage", "alarm_rate")
 """The metrics of a cell (each with its mean, std, median and bootstrap 95 % interval)."""
@@ -230,7 +230,7 @@ def resolve_models(args: Args) -> Args:
 
 
 def check_models(args: Args) -> None:
-    """:func:`rhpc_env.training.check_model` on every model of ``--attacker-models`` and
+    """:func:`rhpc_env.lab.training.check_model` on every model of ``--attacker-models`` and
     ``--defender-models``, in every mode of the matrix: SB3 loads it without an env, its
     sidecar files lie beside it, and it plays its role in spaces of the size the cells give
     it."""

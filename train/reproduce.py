@@ -17,7 +17,7 @@ quasi-static one beside it). Writes, under ``--out``:
   definition) and ``claims.md``: every figure the case studies report beside ours (mean over
   seeds), both physics side by side, each metric defined in one line;
 * ``stability.json`` / ``stability.md``: the paper's Lemma 2 and Theorem 1 checked on the same
-  case studies (:mod:`rhpc_env.stability`), and ``stability_islanded_rhpc.png``.
+  case studies (:mod:`rhpc_env.lab.stability`), and ``stability_islanded_rhpc.png``.
 """
 
 from __future__ import annotations
@@ -35,8 +35,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from rhpc_env import stability, studies  # noqa: E402
 from rhpc_env.atomic import atomic_save, atomic_write_bytes  # noqa: E402
+from rhpc_env.lab import stability, studies  # noqa: E402
 
 MODES = ("grid_connected", "islanded")
 PROTOCOLS = ("rhpc", "traditional")
@@ -250,7 +250,7 @@ def run_physics(physics: str, seeds: list[int], predictor: str | None, out: Path
                 suffix: str) -> tuple[list[dict], list[dict]]:
     """The four case studies and the attack-free detector runs under ``physics``; figures.
     Returns the claims rows and the stability rows (Lemma 2 and Theorem 1 checked on the same
-    case-study runs, :mod:`rhpc_env.stability`; the figure of the islanded RHPC case for the
+    case-study runs, :mod:`rhpc_env.lab.stability`; the figure of the islanded RHPC case for the
     unsuffixed physics)."""
     metrics, stab = {}, []
     for mode in MODES:

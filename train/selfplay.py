@@ -77,7 +77,7 @@ if str(ROOT) not in sys.path:  # run as a script from a checkout
 
 from rhpc_env.config import ConfigError, load_config  # noqa: E402
 from rhpc_env.envs.registration import PETTINGZOO_IDS  # noqa: E402
-from rhpc_env.training import (  # noqa: E402
+from rhpc_env.lab.training import (  # noqa: E402
     MAX_NUM_ENVS,
     SCALE,
     SEED,

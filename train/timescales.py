@@ -11,7 +11,7 @@ as configured), on the islanded feeder:
   P_m and frequency, and of the GFL lag (ln 50 tau_gfl); the largest;
 * secondary settling: the 2 % settling time of the increments x after the same step under RHPC
   on the quasi-static model (an instantaneous primary layer), on an ideal channel;
-* the paper's case studies under the dynamic model (``rhpc_env.studies``, seeds 0..N-1): the
+* the paper's case studies under the dynamic model (``rhpc_env.lab.studies``, seeds 0..N-1): the
   active-DG P bands, the recovery-overshoot ratio, the GFM Q sync error, the peak GFM frequency
   deviation and RoCoF.
 
@@ -33,10 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rhpc_env import sim, studies
+from rhpc_env import sim
 from rhpc_env.atomic import atomic_write_bytes
 from rhpc_env.config import ScenarioConfig, load_config
 from rhpc_env.grid import dynamics
+from rhpc_env.lab import studies
 
 STEP_S = 0.5  # the load step's time
 STEP_MW, STEP_MVAR = 0.2, 0.1

@@ -318,7 +318,7 @@ class RHPCParallelEnv(ParallelEnv):
         self.np_random_seed: int | None = None
         self._renderer = None
         if render_mode is not None:
-            from rhpc_env.render import EpisodeRenderer
+            from rhpc_env.envs.render import EpisodeRenderer
 
             self._renderer = EpisodeRenderer(self.core, render_mode)
 

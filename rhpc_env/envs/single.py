@@ -66,7 +66,7 @@ class _RoleEnv(gym.Env):
         self._renderer = None
         self._warned_horizon = False
         if render_mode is not None:
-            from rhpc_env.render import EpisodeRenderer
+            from rhpc_env.envs.render import EpisodeRenderer
 
             self._renderer = EpisodeRenderer(self.core, render_mode)
 

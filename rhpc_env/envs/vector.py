@@ -126,7 +126,7 @@ class _RoleVectorMixin:
         self._prev_done = np.zeros(num_envs, dtype=bool)
         self._renderer = None
         if render_mode is not None:
-            from rhpc_env.render import EpisodeRenderer
+            from rhpc_env.envs.render import EpisodeRenderer
 
             self._renderer = EpisodeRenderer(self.core, render_mode, row=0)
 
@@ -254,7 +254,7 @@ class RHPCVecEnv(VecEnv):
         self.render_mode = render_mode
         self._renderer = None
         if render_mode is not None:
-            from rhpc_env.render import EpisodeRenderer
+            from rhpc_env.envs.render import EpisodeRenderer
 
             self._renderer = EpisodeRenderer(self.core, render_mode, row=0)
         self._actions: Any = None

@@ -9,7 +9,7 @@ batch of B microgrids at once,
 the implicit Z-bus (Gauss) iteration with one slack bus s, warm-started from the previous step's
 voltages. It converges linearly (about 7 to 9 iterations to 1e-9 pu on this feeder from a flat
 start, fewer warm). One compiled loop (numba) solves the batch row by row, each row to its own
-convergence; ``rhpc_env.bench powerflow`` measures it against pandapower. Nothing on this path
+convergence; ``rhpc_env.lab.bench powerflow`` measures it against pandapower. Nothing on this path
 calls BLAS or numpy's SIMD complex arithmetic, and the compiled code is not ``fastmath``: Z_LL
 itself is built by :func:`_z_bus` (Gauss-Jordan with partial pivoting), so a solution is the
 same bits alone or in any batch, under every BLAS kernel and CPU (numpy's complex multiply and

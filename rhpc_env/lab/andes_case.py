@@ -40,11 +40,10 @@ p2z = q2z = 0 (and pq2z = 0, no switching to impedance at low voltage). A time-d
 must then act on the constant ``PQ.Ppf`` (the power the TDS equations use), not on ``p0`` (used
 by the power flow only): the step is an ``Alter`` event setting Ppf to the stepped load.
 
-The cross-check case of tests/test_andes.py and of the benchmark (``python -m rhpc_env.bench env``,
-``speedup_vs_andes``): :func:`feeder_case` (the islanded case33bw scenario, a 0.2 MW load step at
-t = 0.1 s spread by base share, h = 1 ms), :func:`run_ours` and :func:`run_andes` (the same 2 s
-run on each side) and :func:`timing` (their wall times, best of a few runs each).
-"""
+The cross-check case of tests/test_andes.py and of the benchmark (``python -m rhpc_env.lab.bench
+env``, ``speedup_vs_andes``): :func:`feeder_case` (the islanded case33bw scenario, a 0.2 MW load
+step at t = 0.1 s spread by base share, h = 1 ms), :func:`run_ours` and :func:`run_andes` (the same
+2 s run on each side) and :func:`timing` (their wall times, best of a few runs each). """
 
 from __future__ import annotations
 
