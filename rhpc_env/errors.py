@@ -1,10 +1,14 @@
-"""The project's error for bad input, apart from the modules that raise it (so that
-:mod:`rhpc_env.config` and :mod:`rhpc_env.cyber.graph`, which validates the graph part of a
-config, import it without importing each other)."""
+"""The project's errors for bad input, apart from the modules that raise them (so that every
+module validating a config-like object imports them without importing the others)."""
 
 
 class ConfigError(ValueError):
     """A configuration value is missing, of the wrong type or out of its allowed range."""
 
 
-__all__ = ["ConfigError"]
+class ConfigTypeError(ConfigError, TypeError):
+    """A configuration value of the wrong type (a ConfigError and a TypeError, so that callers
+    catching either, as Python's own keyword checks do, see it)."""
+
+
+__all__ = ["ConfigError", "ConfigTypeError"]

@@ -52,6 +52,7 @@ from dataclasses import dataclass, replace
 import numba
 import numpy as np
 
+from rhpc_env.arrays import readonly
 from rhpc_env.config import AttentionConfig
 
 VALUE_CLIP = 1e15
@@ -310,16 +311,6 @@ def _attention_kernel(recv, own_x, fresh, adj, recv_hist, own_hist, count, pos, 
             if weights.size > 0:
                 softmax_row(scores[bb, i], adj[i], weights[bb, i])
     return ok, new_recv_hist, new_own_hist, ema, new_own_ema, scores
-
-
-def readonly(a: np.ndarray) -> np.ndarray:
-    """``a`` itself if read-only, else a read-only view of it. Kernels see constant inputs such
-    as the graph's (read-only) adjacency as read-only arrays whoever passes them, so that numba
-    compiles one specialisation, not one per writeable flag."""
-    if a.flags.writeable:
-        a = a.view()
-        a.flags.writeable = False
-    return a
 
 
 def _check_update_args(state: AttentionState, recv, own_x, fresh, adj):

@@ -52,7 +52,7 @@ import numpy as np
 from llvmlite import ir
 from numba.extending import intrinsic
 
-from rhpc_env.control.attention import readonly
+from rhpc_env.arrays import readonly
 
 DEFAULT_WEIGHTS = Path(__file__).with_name("lstm_predictor.npz")
 """Where :func:`make_predictor` looks for the shipped LSTM weights."""

@@ -44,8 +44,9 @@ from typing import Literal
 import numba
 import numpy as np
 
+from rhpc_env.arrays import readonly
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.control.attention import clean_value, readonly, softmax_row
+from rhpc_env.control.attention import clean_value, softmax_row
 
 ProtocolKind = Literal["rhpc", "traditional", "wmsr", "median"]
 KINDS: tuple[str, ...] = ("rhpc", "traditional", "wmsr", "median")

@@ -67,6 +67,14 @@ _T_EPS = 1e-9  # tolerance on t >= start_s (t = k * dt is a float product)
 
 AttackKind = Literal["bias", "ramp", "sinusoid", "exponential", "replay", "covert"]
 
+
+def first_attack_step(start_s: float, dt_s: float) -> int:
+    """The first step k whose injection acts: the first k >= 0 with k * dt_s >= start_s, up to
+    float rounding (the one formula of the env, the scripted attacks, the studies and the
+    training scripts)."""
+    return max(0, math.ceil((start_s - _T_EPS) / dt_s - 1e-9))
+
+
 # Parameters each kind reads (besides ``kind`` and ``dims``); a YAML file that sets another one is
 # rejected, so that a typo like ``freq_hz`` in a ramp file does not pass silently.
 KIND_PARAMS: dict[str, frozenset[str]] = {
@@ -231,7 +239,7 @@ class ScriptedAttack:
         self.record_steps = max(1, round(cfg.record_s / dt_s))
         self.rate = covert_rate(cfg, detector) if cfg.kind == "covert" else np.zeros(2)
         # the first attacked step: the first k with k * dt >= start_s (up to float rounding)
-        self._k_start = math.ceil((self.start_s - _T_EPS) / self.dt_s - 1e-9)
+        self._k_start = first_attack_step(self.start_s, self.dt_s)
         # exponential: |a| e^(b te) <= EXP_CAP <=> b te <= ln(EXP_CAP / |a|): the exponent is
         # clipped there first, so that exp never overflows
         self._log_cap = math.log(EXP_CAP / abs(cfg.a)) if cfg.kind == "exponential" else 0.0

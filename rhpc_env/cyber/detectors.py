@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from rhpc_env.arrays import readonly
 from rhpc_env.config import DetectorConfig
-from rhpc_env.control.attention import readonly
 
 ALARM_KINDS = ("chi2", "cusum", "attention")
 
