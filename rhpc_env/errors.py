@@ -1,5 +1,15 @@
-"""The project's errors for bad input, apart from the modules that raise them (so that every
-module validating a config-like object imports them without importing the others)."""
+"""The project's errors for bad input and their one message format, apart from the modules that
+raise them (so that every module validating a config-like object, the communication graph
+included, raises them without importing the others).
+
+Every refusal reads ``NAME must be ALLOWED, got TYPE VALUE`` (:func:`refuse`), for example
+``dgs[1].droop_p_hz_per_mw must be a finite number > 0, got float -0.5``; a rule across fields
+may say what it found instead of a value (``got GFL 'DG5' unreachable``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
 
 
 class ConfigError(ValueError):
@@ -11,4 +21,14 @@ class ConfigTypeError(ConfigError, TypeError):
     catching either, as Python's own keyword checks do, see it)."""
 
 
-__all__ = ["ConfigError", "ConfigTypeError"]
+def refuse(name: str, allowed: str, value: Any = None, *, wrong_type: bool = False,
+           got: str | None = None) -> ConfigError:
+    """The error ``name must be allowed, got type value`` (raise it); ``got`` replaces the
+    type and value by what a rule across fields found. A :class:`ConfigTypeError` where
+    ``wrong_type``."""
+    error = ConfigTypeError if wrong_type else ConfigError
+    shown = f"{type(value).__name__} {value!r}" if got is None else got
+    return error(f"{name} must be {allowed}, got {shown}")
+
+
+__all__ = ["ConfigError", "ConfigTypeError", "refuse"]

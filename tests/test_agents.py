@@ -168,6 +168,7 @@ LIBRARY = Path(rhpc_env.__file__).parent
 FAKE_AGENTS = 'raise ImportError("a user\'s own agents package, not the project\'s")\n'
 BESIDE_FAKE_AGENTS = """
 import json, sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -178,7 +179,7 @@ from rhpc_env.lab.evaluation import Matchup, evaluate
 out = evaluate(Matchup("islanded", "rhpc", "bias"), [0, 1], episode_steps=205)
 stats = SimpleNamespace(obs_rms=SimpleNamespace(mean=np.zeros(2), var=np.ones(2)), clip_obs=10.0,
                         epsilon=1e-8, save=lambda path: open(path, "wb").close())
-rhpc_env.lab.training.atomic_save_normalization(stats, rhpc_env.lab.training.Path("m.zip"))
+rhpc_env.lab.training.atomic_save_normalization(stats, Path("m.zip"))
 print(json.dumps({"damage": out["damage"].tolist(), "agents": "agents" in sys.modules}))
 """
 
@@ -237,3 +238,17 @@ def test_model_pickled_with_agents_policies_constant_features_still_loads(tmp_pa
     assert b"agents.policies" in base64.b64decode(kwargs)
     model = PPO.load(path, device="cpu")
     assert type(model.policy.features_extractor) is ConstantFeatures
+
+
+def test_the_scripted_policy_runs_the_sim_s_waveform_code():
+    """The waveforms are written once (rhpc_env.cyber.attacks): the policy holds a ScriptedAttack
+    of its config, clocked from the same first attacked step, and computes no waveform itself."""
+    from rhpc_env.cyber.attacks import ScriptedAttack, first_attack_step
+    from rhpc_env.policies import scripted
+
+    env = rhpc_env.parallel_env(short_cfg(), agents=("attacker",), predictor=PRED)
+    policy = ScriptedAttackPolicy(env, "exponential")
+    assert isinstance(policy.attack, ScriptedAttack) and policy.attack.cfg is policy.cfg
+    assert policy.attack.k_start == first_attack_step(START, 0.01) == 20
+    source = Path(scripted.__file__).read_text()
+    assert not any(law in source for law in ("sin(", "exp(", "EXP_CAP", "covert_rate"))

@@ -1,4 +1,5 @@
-"""Scripted FDI attacks: shapes, masking, each kind's law, determinism and config loading."""
+"""Scripted FDI attacks: shapes, masking, each kind's law, determinism, config loading and
+validation in the one error format, and the one waveform kernel on any layout of links."""
 
 from __future__ import annotations
 
@@ -7,15 +8,17 @@ import math
 import numpy as np
 import pytest
 
-from rhpc_env.config import ConfigError, DetectorConfig
+from rhpc_env.config import ConfigError, ConfigTypeError, DetectorConfig
 from rhpc_env.cyber.attacks import (
     EXP_CAP,
     AttackConfig,
     ScriptedAttack,
     attack_from_dict,
     covert_rate,
+    link_draws,
     list_attacks,
     load_attack,
+    validate_attack,
 )
 from rhpc_env.cyber.detectors import DetectorState, detect
 
@@ -224,7 +227,7 @@ def test_bad_yaml_raises_config_error_naming_field(tmp_path, text, field):
     p.write_text(text)
     with pytest.raises(ConfigError) as err:
         load_attack(p)
-    assert f"bad.yaml: {field}:" in str(err.value)
+    assert f"bad.yaml: {field} must be " in str(err.value)
 
 
 def test_unknown_name_and_non_mapping():
@@ -249,3 +252,72 @@ def test_members_on_their_own_clocks():
     phis = np.array(phis)
     np.testing.assert_allclose(phis[3:, 1], phis[:-3, 0])
     assert np.any(phis[:, 0] != 0)
+
+
+# --------------------------------------------------------------------------------------------
+# One waveform code (issue 19): the sim's links and a policy's slots run the same kernel.
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_the_waveform_kernel_on_slots_is_the_one_on_links(kind):
+    """The links (B, N, N) flattened to slots (B, 1, N * N) give the same phi, bit for bit, and
+    the same replay recording."""
+    extra = {"random_phase": True} if kind == "sinusoid" else (
+        {} if kind == "replay" else {"random_sign": True})
+    attack = _attack(kind, **extra, **({"record_s": 0.04} if kind == "replay" else {}))
+    state = attack.reset(B, N, _rngs(3))
+    flat = (B, 1, N * N, 2)
+    buffer = None if state.buffer is None else state.buffer.reshape(
+        (B, attack.record_steps) + flat[1:]).copy()
+    comp = _compromised()
+    for k in range(30):
+        ks, ts = np.full(B, k), np.full(B, k * DT)
+        state, phi = attack.inject(state, k, k * DT, _x_true(k), comp)
+        slots = attack.injection(ks, ts, attack.active(ts), state.sign.reshape(flat),
+                                 state.phase.reshape(flat), buffer, _x_true(k).reshape(flat),
+                                 comp.reshape(flat[:3]))
+        np.testing.assert_array_equal(slots.reshape(phi.shape), phi)
+    if buffer is not None:
+        np.testing.assert_array_equal(buffer.reshape(state.buffer.shape), state.buffer)
+
+
+def test_link_draws_are_the_reset_draws():
+    cfg = AttackConfig(kind="sinusoid", random_phase=True, random_sign=True)  # no sign: sinusoid
+    attack = ScriptedAttack(cfg, START, DT)
+    state = attack.reset(B, N, _rngs(5))
+    for b, rng in enumerate(_rngs(5)):
+        sign, phase = link_draws(cfg, rng, (N, N, 2))
+        np.testing.assert_array_equal(sign, np.ones((N, N, 2)))
+        np.testing.assert_array_equal(phase, state.phase[b])
+    sign, _ = link_draws(AttackConfig(kind="bias"), None, (4, 2))  # nothing random: no draw
+    np.testing.assert_array_equal(sign, np.ones((4, 2)))
+
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"dims": (0.0, 0.0)}, r"^dims must be \(P, Q\) flags with at least one 1\.0 \(a dimension "
+                           r"attacked\), got tuple \(0\.0, 0\.0\)$"),
+    ({"dims": (1.0, 2.0)}, r"^dims\[1\] must be one of 0\.0 or 1\.0, got float 2\.0$"),
+    ({"kind": "exponential", "a": 0.0}, r"^a must be a number != 0 for the exponential attack"),
+    ({"a": float("nan")}, r"^a must be a finite number, got float nan$"),
+    ({"b_per_s": -1.0}, r"^b_per_s must be a finite number >= 0, got float -1\.0$"),
+    ({"max_abs": 0.0}, r"^max_abs must be a finite number > 0 or None, got float 0\.0$"),
+    ({"record_s": 61.0}, r"^record_s must be a finite number in \(0, 60\], got float 61\.0$"),
+])
+def test_attack_config_is_refused_in_the_one_format(changes, message):
+    cfg = AttackConfig(**{"kind": "bias", **changes})
+    with pytest.raises(ConfigError, match=message):
+        validate_attack(cfg)
+    with pytest.raises(ConfigError, match=message[1:]):
+        ScriptedAttack(cfg, START, DT)
+
+
+def test_wrong_types_and_the_clock_are_refused_in_the_one_format():
+    with pytest.raises(ConfigTypeError, match=r"^random_sign must be a bool \(True or False\), "
+                                              r"got int 1$"):
+        validate_attack(AttackConfig(kind="bias", random_sign=1))
+    with pytest.raises(ConfigTypeError, match=r"^src\.yaml: a must be a finite number, got str"):
+        attack_from_dict({"kind": "bias", "a": "big"}, source="src.yaml")
+    with pytest.raises(ConfigError, match=r"^start_s must be a finite number >= 0, got float -1"):
+        ScriptedAttack(AttackConfig(kind="bias"), -1.0, DT)
+    with pytest.raises(ConfigError, match=r"^dt_s must be a finite number > 0, got int 0$"):
+        ScriptedAttack(AttackConfig(kind="bias"), START, 0)

@@ -1,14 +1,18 @@
-"""Communication graph: construction, Assumption 2 and r-robustness."""
+"""Communication graph: construction from plain arguments (no config import) and from a
+scenario, Assumption 2 and r-robustness."""
 
+import ast
 import dataclasses
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from rhpc_env.config import ConfigError, load_config
-from rhpc_env.cyber.graph import build_graph, check_assumption2, r_robustness
+import rhpc_env.cyber.graph
+from rhpc_env.config import ConfigError, build_graph, load_config
+from rhpc_env.cyber.graph import check_assumption2, comm_graph, r_robustness
 
 
 def with_comm(cfg, **changes):
@@ -27,7 +31,8 @@ def test_default_graph_passes_assumption2_and_is_3_robust(scenario):
 def test_isolated_gfl_raises_naming_it():
     cfg = load_config("islanded")
     edges = tuple(e for e in cfg.comm.edges if "DG5" not in e)
-    with pytest.raises(ConfigError, match=r"comm\.edges.*'DG5'"):
+    with pytest.raises(ConfigError, match=r"comm\.edges must be links that reach every GFL .*, "
+                                          r"got GFL 'DG5' unreachable"):
         build_graph(with_comm(cfg, edges=edges))
 
 
@@ -49,7 +54,8 @@ def test_gfm_unreachable_from_scada():
     cfg = cfg.replace(control=dataclasses.replace(cfg.control, pinned=("DG1",)))
     # DG3 only talks to GFLs: no SCADA -> DG1 -> DG3 chain over GFM links
     edges = (("DG1", "DG2"), ("DG2", "DG3"), ("DG3", "DG4"), ("DG4", "DG5"))
-    with pytest.raises(ConfigError, match=r"comm\.edges.*GFM 'DG3'"):
+    with pytest.raises(ConfigError, match=r"comm\.edges must be links that reach every GFM .*, "
+                                          r"got GFM 'DG3' unreachable"):
         build_graph(with_comm(cfg, edges=edges))
     # with a DG1-DG3 link it holds
     build_graph(with_comm(cfg, edges=edges + (("DG1", "DG3"),)))
@@ -109,8 +115,8 @@ def test_graph_in_two_parts_pinned_by_scada_is_an_error():
     g = build_graph(bad, check=False)
     check_assumption2(g.adj, g.is_gfm, g.pinned, g.names)  # holds in each part
     assert components(g.adj) == [(0, 1), (2, 3, 4)]
-    message = (r"comm\.edges: the communication graph falls into 2 parts, \['DG1', 'DG2'\] and "
-               r"\['DG3', 'DG4', 'DG5'\]")
+    message = (r"comm\.edges must be links that join the DGs into one graph .*, got 2 parts, "
+               r"\['DG1', 'DG2'\] and \['DG3', 'DG4', 'DG5'\]")
     with pytest.raises(ConfigError, match=message):
         build_graph(bad)
     with pytest.raises(ConfigError, match=message):  # at load (replace validates)
@@ -123,8 +129,9 @@ def test_graph_in_two_parts_pinned_by_scada_is_an_error():
 
 def test_wmsr_f_that_the_in_degrees_cannot_carry_is_an_error():
     cfg = load_config("islanded")  # in-degrees DG1 4, DG2 3, DG3 4, DG4 4, DG5 3; 3-robust
-    with pytest.raises(ConfigError, match=r"control\.wmsr_f = 3: W-MSR drops up to F = 3 .* "
-                                          r"DG2 \(3\), DG5 \(3\)\. Allowed range is \[0, 2\]"):
+    with pytest.raises(ConfigError, match=r"control\.wmsr_f must be an integer in \[0, 2\] for "
+                                          r"this graph \(W-MSR drops up to F .* with F = 3 .*: "
+                                          r"DG2 \(3\), DG5 \(3\)\), got int 3"):
         with_wmsr(cfg, 3)
     with_wmsr(cfg, 3, protocol="rhpc")  # F is W-MSR's only
 
@@ -142,3 +149,34 @@ def test_wmsr_f_that_weakens_the_guarantee_is_a_warning():
         warnings.simplefilter("error")
         with_wmsr(cfg, 1)  # the packaged graph is 3-robust: F = 1 keeps the guarantee
         with_wmsr(cfg, 0)
+
+
+def test_graph_from_plain_arguments_is_the_scenario_graph(scenario):
+    """comm_graph takes names, kinds, edges, pins and F; build_graph adapts a scenario to it."""
+    g = build_graph(scenario)
+    plain = comm_graph([dg.name for dg in scenario.dgs], [dg.kind == "gfm" for dg in scenario.dgs],
+                       scenario.comm.edges)
+    assert plain.names == g.names and plain.edges == g.edges
+    for a, b in ((plain.adj, g.adj), (plain.pinned, g.pinned), (plain.is_gfm, g.is_gfm)):
+        np.testing.assert_array_equal(a, b)
+        assert not a.flags.writeable
+    pinned = comm_graph(g.names, g.is_gfm, scenario.comm.edges, pinned=("DG3",))
+    np.testing.assert_array_equal(pinned.pinned, [False, False, True, False, False])
+    with pytest.raises(ConfigError, match=r"control\.pinned must be names of GFMs, at least one"):
+        comm_graph(g.names, g.is_gfm, scenario.comm.edges, pinned=("DG2",))  # a GFL: no pin
+    with pytest.raises(ConfigError, match=r"comm\.edges\[1\] must be a pair of two different "
+                                          r"DGs, each one of \['DG1', .*\], got tuple "
+                                          r"\('DG2', 'DG2'\)"):
+        comm_graph(g.names, g.is_gfm, (("DG1", "DG2"), ("DG2", "DG2")))
+    with pytest.raises(ConfigError, match=r"control\.wmsr_f must be an integer in \[0, 2\]"):
+        comm_graph(g.names, g.is_gfm, scenario.comm.edges, wmsr_f=3)
+    comm_graph(g.names, g.is_gfm, scenario.comm.edges, wmsr_f=3, check=False)
+
+
+def test_the_graph_module_imports_no_configuration():
+    """cyber/graph.py takes plain arguments: not even a type-only import of rhpc_env.config."""
+    tree = ast.parse(Path(rhpc_env.cyber.graph.__file__).read_text())
+    named = {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import)
+             for alias in node.names}
+    named |= {node.module or "" for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+    assert not any(name.startswith("rhpc_env.config") for name in named), named

@@ -28,15 +28,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 
-from rhpc_env.errors import ConfigError, ConfigTypeError
+from rhpc_env.errors import ConfigError, ConfigTypeError, refuse
 
-Kind = Literal["bool", "int", "float", "choice", "str"]
+Kind = Literal["bool", "int", "float", "choice", "str", "each"]
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,9 @@ class Rule:
 
     Kinds: "bool" (``bool`` or ``numpy.bool_``), "int" (``int`` or a numpy integer; neither a
     bool nor a float, not even an integral one such as 300.0), "float" (any real number but a
-    bool, finite), "choice" (one of ``choices``) and "str" (any string).
+    bool, finite), "choice" (one of ``choices``; where they are numbers, any real number but a
+    bool equal to one of them, stored as that choice), "str" (any string) and "each" (a tuple or
+    list whose every item ``item`` allows, item i named ``name[i]``; stored as a tuple).
     """
 
     kind: Kind
@@ -59,6 +62,7 @@ class Rule:
     choices: tuple[Any, ...] = ()
     optional: bool = False
     also: tuple[Rule, ...] = ()
+    item: Rule | None = None
 
     def describe(self) -> str:
         """The allowed values in words, e.g. "an integer in [1, 4096] or None"."""
@@ -67,6 +71,10 @@ class Rule:
             text = items[0] if len(items) == 1 else (
                 "one of " + ", ".join(items[:-1]) + " or " + items[-1])
             return text
+        if self.kind == "each":
+            assert self.item is not None
+            return "a list of items each " + self.item.describe() + (
+                " or None" if self.optional else "")
         text = {"bool": "a bool (True or False)", "int": "an integer", "str": "a string",
                 "float": "a finite number"}[self.kind]
         text += self._bounds()
@@ -101,12 +109,18 @@ class Rule:
                          f"{value!r}")
 
         if self.kind == "choice":
-            kinds = tuple({type(c) for c in self.choices})
-            if not isinstance(value, kinds):
+            numbers = all(_is_number(c) for c in self.choices)
+            if not (_is_number(value) if numbers else isinstance(
+                    value, tuple({type(c) for c in self.choices}))):
                 raise refused(ConfigTypeError)
             if value not in self.choices:
                 raise refused(ConfigError)
-            return value
+            return self.choices[self.choices.index(value)]
+        if self.kind == "each":
+            if not isinstance(value, (tuple, list)):
+                raise refused(ConfigTypeError)
+            assert self.item is not None
+            return tuple(self.item.check(f"{name}[{i}]", v) for i, v in enumerate(value))
         if self.kind == "str":
             if not isinstance(value, str):
                 raise refused(ConfigTypeError)
@@ -116,8 +130,8 @@ class Rule:
             if not is_bool:
                 raise refused(ConfigTypeError)
             return bool(value)
-        types = (int, np.integer) if self.kind == "int" else (int, float, np.integer, np.floating)
-        if is_bool or not isinstance(value, types):
+        if not (_is_number(value) and (self.kind == "float" or isinstance(
+                value, (int, np.integer)))):
             raise refused(ConfigTypeError)
         if not self.admits(float(value)):
             raise refused(ConfigError)
@@ -131,6 +145,12 @@ class Rule:
         above = self.low is None or (value > self.low if self.low_open else value >= self.low)
         below = self.high is None or (value < self.high if self.high_open else value <= self.high)
         return above and below
+
+
+def _is_number(value: Any) -> bool:
+    """A real number that is not a bool (Python's or numpy's)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_))
 
 
 def Bool(*, optional: bool = False) -> Rule:  # noqa: N802 (a rule's constructor, read as a type)
@@ -155,9 +175,19 @@ def Choice(*choices: Any, optional: bool = False) -> Rule:  # noqa: N802
     return Rule("choice", choices=tuple(choices), optional=optional)
 
 
+def OneOf(literal: Any, *, optional: bool = False) -> Rule:  # noqa: N802
+    """One of the values of the ``Literal`` type ``literal`` (its annotation's own list)."""
+    return Choice(*typing.get_args(literal), optional=optional)
+
+
 def Str(*, optional: bool = False) -> Rule:  # noqa: N802
     """Any string."""
     return Rule("str", optional=optional)
+
+
+def Each(item: Rule, *, optional: bool = False) -> Rule:  # noqa: N802
+    """A tuple (or list) whose every item ``item`` allows: ``Each(Float(0))`` for (2.0, 2.0)."""
+    return Rule("each", optional=optional, item=item)
 
 
 def ranged(default: Any = dataclasses.MISSING, rule: Rule | None = None, *,
@@ -209,12 +239,5 @@ def _check_inside(value: Any, path: str, label: Callable[[str], str]) -> None:
             _check_inside(item, f"{path}[{key!r}]", label)
 
 
-def refuse(name: str, allowed: str, value: Any, *, wrong_type: bool = False) -> ConfigError:
-    """The error of a rule across fields, in the one format: ``name must be allowed, got
-    type value`` (raise it)."""
-    error = ConfigTypeError if wrong_type else ConfigError
-    return error(f"{name} must be {allowed}, got {type(value).__name__} {value!r}")
-
-
-__all__ = ["Bool", "Choice", "Float", "Int", "Rule", "Str", "check", "join", "ranged", "refuse",
-           "rule_of", "rules"]
+__all__ = ["Bool", "Choice", "Each", "Float", "Int", "OneOf", "Rule", "Str", "check", "join",
+           "ranged", "refuse", "rule_of", "rules"]

@@ -30,17 +30,24 @@ With t0 = ``start_s``, te = t - t0 and n = the number of steps since the first a
 
 Randomness (per-link signs, phases) is drawn at :meth:`ScriptedAttack.reset` from one
 ``np.random.Generator`` per batch member, in member order, so that a member's attack does not
-depend on the others. A generator is only drawn from when the config asks for randomness
-(``random_sign`` / ``random_phase``): pass a dedicated child generator if other components must
-not see their draws shift with the attack config.
+depend on the others (:func:`link_draws`). A generator is only drawn from when the config asks
+for randomness (``random_sign`` / ``random_phase``): pass a dedicated child generator if other
+components must not see their draws shift with the attack config.
 
-:meth:`ScriptedAttack.inject` is one compiled kernel (numba) over the members and links.
+The waveforms are written once, in one compiled kernel (numba) over the members and any layout
+of links (:meth:`ScriptedAttack.injection`): the sim's links (B, N, N) through
+:meth:`ScriptedAttack.inject`, and the attacker's observed slots (B, 1, S) of
+:class:`rhpc_env.policies.ScriptedAttackPolicy`, which plays these attacks through the action
+space.
+
+:class:`AttackConfig` declares each parameter's range beside it (:mod:`rhpc_env.config.fields`);
+:func:`validate_attack` checks them and the rules across them, in the one error format.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -48,16 +55,11 @@ from typing import Any, Literal
 import numba
 import numpy as np
 
-from rhpc_env.config import (
-    ConfigError,
-    DetectorConfig,
-    ScenarioConfig,
-    build_dataclass,
-    config_dir,
-    packaged_names,
-    read_yaml,
-    resolve_path,
-)
+from rhpc_env.config.fields import Bool, Choice, Each, Float, OneOf, check, ranged
+from rhpc_env.config.files import config_dir, packaged_names, read_yaml, resolve_path
+from rhpc_env.config.loading import build_dataclass
+from rhpc_env.config.schema import DetectorConfig, ScenarioConfig
+from rhpc_env.errors import ConfigError, refuse
 
 EXP_CAP = 1e12  # magnitude cap of the exponential attack, so that phi stays finite
 MAX_RECORD_S = 60.0
@@ -100,68 +102,59 @@ class AttackConfig:
     drawn at reset. ``random_phase``: a sinusoid phase per link and dimension uniform in [0, 2 pi).
     """
 
-    kind: AttackKind
-    dims: tuple[float, float] = (1.0, 1.0)
-    a: float = 0.05
-    b_per_s: float = 2.0
-    freq_hz: float = 0.5
-    record_s: float = 1.0
-    margin: float = 0.5
-    max_abs: float | None = None
-    random_sign: bool = False
-    random_phase: bool = False
+    kind: AttackKind = ranged(rule=OneOf(AttackKind))
+    dims: tuple[float, float] = ranged((1.0, 1.0), Each(Choice(0.0, 1.0)))
+    a: float = ranged(0.05, Float())
+    b_per_s: float = ranged(2.0, Float(0))
+    freq_hz: float = ranged(0.5, Float(0, low_open=True))
+    record_s: float = ranged(1.0, Float(0, MAX_RECORD_S, low_open=True))
+    margin: float = ranged(0.5, Float(0, 1, low_open=True, high_open=True))
+    max_abs: float | None = ranged(None, Float(0, low_open=True, optional=True))
+    random_sign: bool = ranged(False, Bool())
+    random_phase: bool = ranged(False, Bool())
+
+    def uses(self, param: str) -> bool:
+        """Whether this kind reads ``param`` (:data:`KIND_PARAMS`)."""
+        return param in KIND_PARAMS[self.kind]
 
     @property
     def needs_rng(self) -> bool:
         """Whether :meth:`ScriptedAttack.reset` draws from the per-member generators."""
-        return (self.random_sign and "random_sign" in KIND_PARAMS[self.kind]) or (
-            self.random_phase and "random_phase" in KIND_PARAMS[self.kind]
-        )
+        return (self.random_sign and self.uses("random_sign")) or (
+            self.random_phase and self.uses("random_phase"))
 
 
-def _check(ok: bool, path: str, message: str) -> None:
-    if not ok:
-        raise ConfigError(f"{path}: {message}")
-
-
-def validate_attack(cfg: AttackConfig) -> None:
-    """Check the ranges of an :class:`AttackConfig`; raise :class:`ConfigError` naming the field."""
-    _check(cfg.kind in KIND_PARAMS, "kind",
-           f"got {cfg.kind!r}, allowed values are {sorted(KIND_PARAMS)}")
-    for m, d in enumerate(cfg.dims):
-        _check(d in (0.0, 1.0), f"dims[{m}]", f"must be 0 or 1 (dim {m} attacked or not), got {d}")
-    _check(any(d == 1.0 for d in cfg.dims), "dims", "at least one of P, Q must be attacked")
-    _check(math.isfinite(cfg.a), "a", f"must be finite, got {cfg.a}")
-    if cfg.kind == "exponential":
-        _check(cfg.a != 0.0, "a", "the exponential attack needs a != 0 (it is the initial value)")
-    _check(math.isfinite(cfg.b_per_s) and cfg.b_per_s >= 0, "b_per_s",
-           f"must be a finite number >= 0, got {cfg.b_per_s}")
-    _check(math.isfinite(cfg.freq_hz) and cfg.freq_hz > 0, "freq_hz",
-           f"must be a finite number > 0, got {cfg.freq_hz}")
-    _check(0 < cfg.record_s <= MAX_RECORD_S, "record_s",
-           f"allowed range is (0, {MAX_RECORD_S}] s, got {cfg.record_s}")
-    _check(0 < cfg.margin < 1, "margin", f"allowed range is (0, 1), got {cfg.margin}")
-    if cfg.max_abs is not None:
-        _check(math.isfinite(cfg.max_abs) and cfg.max_abs > 0, "max_abs",
-               f"must be a finite number > 0 (or null), got {cfg.max_abs}")
+def validate_attack(cfg: AttackConfig, label: Callable[[str], str] = lambda name: name) -> None:
+    """Check the ranges of an :class:`AttackConfig` and the rules across its fields (a dimension
+    attacked, an exponential's nonzero start); raise :class:`ConfigError` naming the field
+    (``label`` turns its name into the one shown)."""
+    check(cfg, label=label)
+    if 1.0 not in cfg.dims:
+        raise refuse(label("dims"), "(P, Q) flags with at least one 1.0 (a dimension attacked)",
+                     cfg.dims)
+    if cfg.kind == "exponential" and cfg.a == 0.0:
+        raise refuse(label("a"), "a number != 0 for the exponential attack (its initial value)",
+                     cfg.a)
 
 
 def attack_from_dict(data: Any, source: str = "attack") -> AttackConfig:
     """Build and validate an :class:`AttackConfig` from plain data (as parsed from YAML).
 
-    Errors read ``<source>: <field>: <message>``.
+    Errors read ``<source>: <field> must be ...``; a parameter that the kind does not read is
+    refused, so that a typo like ``freq_hz`` in a ramp file does not pass silently.
     """
-    try:
-        if not isinstance(data, dict):
-            raise ConfigError(f"expected a mapping, got {type(data).__name__}")
-        cfg = build_dataclass(AttackConfig, data, "")
-        allowed = KIND_PARAMS[cfg.kind] | {"kind", "dims"}
-        extra = sorted(set(data) - allowed)
-        _check(not extra, extra[0] if extra else "",
-               f"not a parameter of kind {cfg.kind!r}; its parameters are {sorted(allowed)}")
-        validate_attack(cfg)
-    except ConfigError as err:
-        raise ConfigError(f"{source}: {err}") from err
+    def label(name: str) -> str:
+        return f"{source}: {name}"
+
+    if not isinstance(data, dict):
+        raise refuse(source, "a mapping", data, wrong_type=True)
+    cfg = build_dataclass(AttackConfig, data, "", label)
+    allowed = KIND_PARAMS[cfg.kind] | {"kind", "dims"}
+    extra = sorted(set(data) - allowed)
+    if extra:
+        raise refuse(label(extra[0]), f"a parameter of kind {cfg.kind!r}, one of "
+                     f"{sorted(allowed)}", data[extra[0]])
+    validate_attack(cfg, label)
     return cfg
 
 
@@ -208,6 +201,19 @@ class AttackState:
     buffer: np.ndarray | None = None
 
 
+def link_draws(cfg: AttackConfig, rng: np.random.Generator,
+               shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(sign, phase) of ``shape`` (links x 2 dims): signs (integers in {0, 1} -> -1/+1) when
+    ``random_sign``, then phases (uniform [0, 2 pi)) when ``random_phase``, each drawn from
+    ``rng`` only where the kind reads it; else ones and zeros."""
+    sign, phase = np.ones(shape), np.zeros(shape)
+    if cfg.random_sign and cfg.uses("random_sign"):
+        sign = 2.0 * rng.integers(0, 2, size=shape) - 1.0
+    if cfg.random_phase and cfg.uses("random_phase"):
+        phase = rng.uniform(0.0, 2.0 * math.pi, size=shape)
+    return sign, phase
+
+
 class ScriptedAttack:
     """A scripted FDI attack over a batch: ``reset`` once per episode, ``inject`` once per step.
 
@@ -225,25 +231,24 @@ class ScriptedAttack:
         detector: DetectorConfig | None = None,
     ) -> None:
         validate_attack(cfg)
-        if not (math.isfinite(start_s) and start_s >= 0):
-            raise ValueError(f"start_s must be a finite number >= 0, got {start_s}")
-        if not (math.isfinite(dt_s) and dt_s > 0):
-            raise ValueError(f"dt_s must be a finite number > 0, got {dt_s}")
+        start_s = Float(0).check("start_s", start_s)
+        dt_s = Float(0, low_open=True).check("dt_s", dt_s)
         if cfg.kind == "covert" and detector is None:
-            raise ValueError("the covert attack needs the DetectorConfig it hides from")
+            raise refuse("detector", "the DetectorConfig the covert attack hides from", None)
         self.cfg = cfg
-        self.start_s = float(start_s)
-        self.dt_s = float(dt_s)
+        self.start_s = start_s
+        self.dt_s = dt_s
         self.detector = detector
         self.dims_mask = np.asarray(cfg.dims, dtype=float) > 0  # (2,)
         self.record_steps = max(1, round(cfg.record_s / dt_s))
         self.rate = covert_rate(cfg, detector) if cfg.kind == "covert" else np.zeros(2)
-        # the first attacked step: the first k with k * dt >= start_s (up to float rounding)
-        self._k_start = first_attack_step(self.start_s, self.dt_s)
+        self.k_start = first_attack_step(self.start_s, self.dt_s)
+        self._kind = KINDS.index(cfg.kind)  # its code in the compiled kernel
+        self._omega = 2.0 * math.pi * cfg.freq_hz
         # exponential: |a| e^(b te) <= EXP_CAP <=> b te <= ln(EXP_CAP / |a|): the exponent is
         # clipped there first, so that exp never overflows
         self._log_cap = math.log(EXP_CAP / abs(cfg.a)) if cfg.kind == "exponential" else 0.0
-        has_cap = cfg.max_abs is not None and "max_abs" in KIND_PARAMS[cfg.kind]
+        has_cap = cfg.max_abs is not None and cfg.uses("max_abs")
         self._cap = float(cfg.max_abs) if has_cap else math.inf  # |phi| <= cap (NaN stays)
 
     def reset(
@@ -251,9 +256,8 @@ class ScriptedAttack:
     ) -> AttackState:
         """Fresh state for B = ``batch`` microgrids of ``n`` DGs; ``rngs``: one generator each.
 
-        Draws, per member in order, only what the config needs: signs (integers in {0, 1}
-        -> -1/+1, shape (N, N, 2)) when ``random_sign``, then phases (uniform [0, 2 pi),
-        (N, N, 2)) when ``random_phase``.
+        Draws, per member in order, only what the config needs (:func:`link_draws` of shape
+        (N, N, 2)).
         """
         shape = (batch, n, n, 2)
         sign = np.ones(shape)
@@ -262,13 +266,8 @@ class ScriptedAttack:
             if rngs is None or len(rngs) != batch:
                 got = "None" if rngs is None else f"{len(rngs)}"
                 raise ValueError(f"need one generator per batch member ({batch}), got {got}")
-            use_sign = self.cfg.random_sign and "random_sign" in KIND_PARAMS[self.cfg.kind]
-            use_phase = self.cfg.random_phase and "random_phase" in KIND_PARAMS[self.cfg.kind]
             for b, rng in enumerate(rngs):
-                if use_sign:
-                    sign[b] = 2.0 * rng.integers(0, 2, size=(n, n, 2)) - 1.0
-                if use_phase:
-                    phase[b] = rng.uniform(0.0, 2.0 * math.pi, size=(n, n, 2))
+                sign[b], phase[b] = link_draws(self.cfg, rng, shape[1:])
         buffer = None
         if self.cfg.kind == "replay":
             buffer = np.zeros((batch, self.record_steps, n, n, 2))
@@ -308,14 +307,24 @@ class ScriptedAttack:
             k = np.ascontiguousarray(np.broadcast_to(k, (state.batch,)))
         if t.shape != (state.batch,):
             t = np.ascontiguousarray(np.broadcast_to(t, (state.batch,)))
-        cfg = self.cfg
-        kind = KINDS.index(cfg.kind)
-        phi = _inject_kernel(
-            kind, cfg.a, cfg.b_per_s, 2.0 * math.pi * cfg.freq_hz, self._log_cap, self._cap,
-            self.rate, self.record_steps, self.start_s, self._k_start, state.sign, state.phase,
-            state.buffer if state.buffer is not None else _NO_BUFFER, np.ascontiguousarray(x),
-            np.ascontiguousarray(comp), self.dims_mask, k, t)
+        phi = self.injection(k, t, None, state.sign, state.phase, state.buffer,
+                             np.ascontiguousarray(x), np.ascontiguousarray(comp))
         return state, phi
+
+    def injection(self, k: np.ndarray, t: np.ndarray, active: np.ndarray | None,
+                  sign: np.ndarray, phase: np.ndarray, buffer: np.ndarray | None, x: np.ndarray,
+                  links: np.ndarray) -> np.ndarray:
+        """phi (B, P, Q, 2) on links of any layout (B, P, Q) (the sim's (B, N, N), a policy's
+        slots (B, 1, S)): member b at step ``k[b]``, time ``t[b]``, attacking where
+        ``active[b]`` (B,) bool (None: where :meth:`active` at ``t[b]``), on the ``links``
+        (B, P, Q) bool, with per-link ``sign`` and ``phase`` (B, P, Q, 2); ``replay`` records
+        the true values ``x`` (B, P, Q, 2) in ``buffer`` (B, record_steps, P, Q, 2) and replays
+        them."""
+        cfg = self.cfg
+        return _inject_kernel(
+            self._kind, cfg.a, cfg.b_per_s, self._omega, self._log_cap, self._cap, self.rate,
+            self.record_steps, self.start_s, self.k_start, sign, phase,
+            buffer if buffer is not None else _NO_BUFFER, x, links, self.dims_mask, active, k, t)
 
 
 KINDS: tuple[str, ...] = ("bias", "ramp", "sinusoid", "exponential", "covert", "replay")
@@ -325,20 +334,23 @@ _NO_BUFFER = np.zeros((1, 1, 1, 1, 1))
 
 @numba.njit(cache=True)
 def _inject_kernel(kind, a, b_per_s, omega, log_cap, cap, rate, record_steps, start_s, k_start,
-                   sign, phase, buffer, x, comp, dims, k, t):  # pragma: no cover (compiled)
-    """phi (B, N, N, 2) of :meth:`ScriptedAttack.inject` (writes the replay recording)."""
-    b, n = comp.shape[0], comp.shape[1]
-    phi = np.zeros((b, n, n, 2))
+                   sign, phase, buffer, x, comp, dims, active, k, t):  # pragma: no cover
+    """phi (B, P, Q, 2) of :meth:`ScriptedAttack.injection` (writes the replay recording)."""
+    b, n_p, n_q = comp.shape
+    phi = np.zeros((b, n_p, n_q, 2))
     for bb in range(b):
-        if not t[bb] + _T_EPS >= start_s:
-            continue  # beta = 0 before start_s
+        if active is None:  # pruned at compile time: the sim's clock, the time rule
+            if not t[bb] + _T_EPS >= start_s:
+                continue  # beta = 0 before start_s
+        elif not active[bb]:
+            continue
         n_since = max(k[bb] - k_start, 0)
         te = max(0.0, t[bb] - start_s)
         magnitude = a * math.exp(min(b_per_s * te, log_cap)) if kind == EXPONENTIAL else 0.0
         recording = n_since < record_steps
         slot = n_since if recording else (n_since - record_steps) % record_steps
-        for i in range(n):
-            for j in range(n):
+        for i in range(n_p):
+            for j in range(n_q):
                 for m in range(2):
                     s = sign[bb, i, j, m]
                     if kind == BIAS:
@@ -381,6 +393,8 @@ __all__ = [
     "attack_from_dict",
     "attack_from_scenario",
     "covert_rate",
+    "first_attack_step",
+    "link_draws",
     "list_attacks",
     "load_attack",
     "validate_attack",

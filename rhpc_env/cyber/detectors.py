@@ -23,7 +23,10 @@ resets nor advances a run. A non-finite residual (an injection of 1e12 overflows
 or NaN may come in) counts as infinitely large: it alarms in chi-square and CUSUM, and because
 CUSUM resets on alarm the state stays finite.
 
-:func:`detect` is one compiled kernel (numba) over the links.
+:func:`detect` is one compiled kernel (numba) over the links. The thresholds are the scenario's
+``detectors`` section (:class:`rhpc_env.config.DetectorConfig`, whose ranges are declared and
+checked there); the helpers' arguments (``dof``, ``p_false_alarm``) are refused in the same
+format (:mod:`rhpc_env.config.fields`).
 """
 
 from __future__ import annotations
@@ -35,7 +38,9 @@ import numba
 import numpy as np
 
 from rhpc_env.arrays import readonly
-from rhpc_env.config import DetectorConfig
+from rhpc_env.config.fields import Float, Int
+from rhpc_env.config.schema import DetectorConfig
+from rhpc_env.errors import refuse
 
 ALARM_KINDS = ("chi2", "cusum", "attention")
 
@@ -173,8 +178,7 @@ def chi2_sf(x: float | np.ndarray, dof: int = 2) -> float | np.ndarray:
 
     For 2k dof: exp(-x/2) sum_{i<k} (x/2)^i / i!; with 2 dof simply exp(-x/2).
     """
-    if dof <= 0 or dof % 2:
-        raise ValueError(f"only even dof >= 2 are supported, got {dof}")
+    _check_dof(dof)
     h = np.maximum(np.asarray(x, dtype=float), 0.0) / 2.0
     term = np.ones_like(h)
     total = np.ones_like(h)
@@ -191,8 +195,8 @@ def chi2_threshold(p_false_alarm: float, dof: int = 2) -> float:
     With 2 dof: -2 ln(p) (p = 1e-3 gives 13.82, the default ``chi2_threshold``); other even dof by
     bisection on :func:`chi2_sf`.
     """
-    if not 0 < p_false_alarm < 1:
-        raise ValueError(f"p_false_alarm must lie in (0, 1), got {p_false_alarm}")
+    Float(0, 1, low_open=True, high_open=True).check("p_false_alarm", p_false_alarm)
+    _check_dof(dof)
     if dof == 2:
         return -2.0 * math.log(p_false_alarm)
     lo, hi = 0.0, 1.0
@@ -205,6 +209,12 @@ def chi2_threshold(p_false_alarm: float, dof: int = 2) -> float:
         else:
             hi = mid
     return 0.5 * (lo + hi)
+
+
+def _check_dof(dof: int) -> None:
+    """Only an even number of degrees of freedom (>= 2) has the closed form."""
+    if Int(2).check("dof", dof) % 2:
+        raise refuse("dof", "an even integer >= 2", dof)
 
 
 def chi2_false_alarm_prob(cfg: DetectorConfig) -> float:

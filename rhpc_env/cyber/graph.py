@@ -1,14 +1,19 @@
-"""Communication graph of the secondary layer, Assumption 2 and r-robustness.
+"""The communication graph of the secondary layer: its adjacency, Assumption 2, connectivity,
+r-robustness and W-MSR's F against it.
 
-adj (N, N) bool, adj[i, j] = True when DG i receives from DG j (no self loops). The config's
-``comm.edges`` are DG-name pairs, undirected unless ``comm.directed`` (then (sender, receiver)).
-SCADA (node 0 of the paper, not a row of adj) sends to the pinned GFMs N0 (``control.pinned``,
-default every GFM).
+:func:`comm_graph` builds a :class:`CommGraph` from plain arguments (the DG names, which are
+GFMs, the edges as DG-name pairs, undirected unless ``directed`` (then (sender, receiver)), the
+pinned GFMs, W-MSR's F); it imports nothing of the configuration, whose
+:func:`rhpc_env.config.build_graph` adapts a scenario to it. adj (N, N) bool, adj[i, j] = True
+when DG i receives from DG j (no self loops). SCADA (node 0 of the paper, not a row of adj) sends
+to the pinned GFMs N0 (default every GFM). Errors are :class:`~rhpc_env.errors.ConfigError` in
+the one format (:func:`rhpc_env.errors.refuse`), naming the scenario field they concern
+(``comm.edges``, ``control.pinned``, ``control.wmsr_f``).
 
 Assumption 2 (paper, asm:topology): the subgraph of SCADA and the GFMs contains a spanning tree
 rooted at SCADA (SCADA -> pinned GFMs, then GFM -> GFM links), and every GFL is reached by a
 directed path from at least one GFM (through any nodes). :func:`check_assumption2` raises
-:class:`ConfigError` naming ``comm.edges`` and the first unreachable DG.
+naming ``comm.edges`` and the first unreachable DG.
 
 Connectivity: Assumption 2 holds in a graph of two components when SCADA pins a GFM in each,
 but then the parts share nothing but SCADA's reference and no consensus forms across them, so
@@ -24,26 +29,23 @@ W-MSR's F (``control.wmsr_f``, checked by :func:`check_wmsr` when ``control.prot
 ``wmsr``). The protocol drops, per dimension, up to F neighbour values above a node's own and up
 to F below (fewer if fewer exist), then averages the rest, or holds its own value when none is
 left. A node with 1 <= in-degree <= F therefore drops every neighbour whose value differs from
-its own: it never moves toward its neighbours, and consensus is impossible. That is an error
-(:class:`ConfigError`). A node with F < in-degree < 2F + 1 can still be left with no neighbour
-(when its neighbours' values straddle its own), and a graph that is not (2F + 1)-robust loses
-W-MSR's guarantee: those only weaken the protocol (unit tests and ablations use them on purpose),
-so they are warnings, each naming the nodes and degrees or the robustness. The robustness is
-checked for N <= MAX_BRUTE_FORCE_NODES (the brute force), not beyond.
+its own: it never moves toward its neighbours, and consensus is impossible. That is an error. A
+node with F < in-degree < 2F + 1 can still be left with no neighbour (when its neighbours'
+values straddle its own), and a graph that is not (2F + 1)-robust loses W-MSR's guarantee:
+those only weaken the protocol (unit tests and ablations use them on purpose), so they are
+warnings, each naming the nodes and degrees or the robustness. The robustness is checked for
+N <= MAX_BRUTE_FORCE_NODES (the brute force), not beyond.
 """
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
-from rhpc_env.errors import ConfigError
-
-if TYPE_CHECKING:
-    from rhpc_env.config import ScenarioConfig
+from rhpc_env.errors import refuse
 
 MAX_BRUTE_FORCE_NODES = 12
 
@@ -54,7 +56,7 @@ class CommGraph:
 
     names (N,) DG names; adj (N, N) bool receiver x sender; pinned, is_gfm (N,) bool; edges: the
     directed links as (sender, receiver) index pairs, sorted (both directions of an undirected
-    config edge).
+    config edge). The arrays are read-only.
     """
 
     names: tuple[str, ...]
@@ -72,47 +74,53 @@ class CommGraph:
         return tuple(int(j) for j in np.flatnonzero(self.adj[i]))
 
 
-def _frozen(a: np.ndarray) -> np.ndarray:
-    a = np.array(a)
-    a.setflags(write=False)
-    return a
-
-
 def adjacency(
-    names: tuple[str, ...], edges: tuple[tuple[str, str], ...], directed: bool
+    names: Sequence[str], edges: Sequence[tuple[str, str]], directed: bool
 ) -> np.ndarray:
     """(N, N) bool receiver x sender from DG-name pairs ((sender, receiver) when directed)."""
     index = {name: k for k, name in enumerate(names)}
     adj = np.zeros((len(names), len(names)), dtype=bool)
     for k, (src, dst) in enumerate(edges):
-        if src not in index or dst not in index:
-            raise ConfigError(f"comm.edges[{k}]: ({src!r}, {dst!r}) must name DGs {list(names)}")
-        if src == dst:
-            raise ConfigError(f"comm.edges[{k}]: a link needs two different DGs")
+        if src not in index or dst not in index or src == dst:
+            raise refuse(f"comm.edges[{k}]", f"a pair of two different DGs, each one of "
+                         f"{list(names)}", (src, dst))
         adj[index[dst], index[src]] = True
         if not directed:
             adj[index[src], index[dst]] = True
     return adj
 
 
-def build_graph(cfg: ScenarioConfig, check: bool = True) -> CommGraph:
-    """The communication graph of a scenario; with ``check`` it must satisfy Assumption 2."""
-    names = tuple(dg.name for dg in cfg.dgs)
-    adj = adjacency(names, cfg.comm.edges, cfg.comm.directed)
-    is_gfm = np.array([dg.kind == "gfm" for dg in cfg.dgs])
-    pinned_names = cfg.control.pinned
-    if pinned_names is None:
-        pinned = is_gfm.copy()
+def comm_graph(
+    names: Sequence[str],
+    is_gfm: Sequence[bool],
+    edges: Sequence[tuple[str, str]],
+    *,
+    directed: bool = False,
+    pinned: Sequence[str] | None = None,
+    wmsr_f: int | None = None,
+    check: bool = True,
+) -> CommGraph:
+    """The communication graph of the DGs ``names`` (``is_gfm`` each) linked by ``edges``
+    (DG-name pairs, (sender, receiver) when ``directed``); SCADA pins the GFMs named in
+    ``pinned`` (None: every GFM). With ``check`` it must satisfy Assumption 2, be one component
+    and, where W-MSR runs with F = ``wmsr_f`` (None: it does not), carry that F."""
+    names = tuple(names)
+    adj = adjacency(names, edges, directed)
+    gfm = np.array(is_gfm, dtype=bool)
+    if pinned is None:
+        pins = gfm.copy()
     else:
-        pinned = np.array([name in pinned_names for name in names]) & is_gfm
+        pins = np.array([name in pinned for name in names], dtype=bool) & gfm
     if check:
-        check_assumption2(adj, is_gfm, pinned, names)
+        check_assumption2(adj, gfm, pins, names)
         check_connected(adj, names)
-        if cfg.control.protocol == "wmsr":
-            check_wmsr(adj, cfg.control.wmsr_f, names)
+        if wmsr_f is not None:
+            check_wmsr(adj, wmsr_f, names)
     receivers, senders = np.nonzero(adj)
-    edges = tuple(sorted((int(j), int(i)) for i, j in zip(receivers, senders, strict=True)))
-    return CommGraph(names, _frozen(adj), _frozen(pinned), _frozen(is_gfm), edges)
+    links = tuple(sorted((int(j), int(i)) for i, j in zip(receivers, senders, strict=True)))
+    for a in (adj, pins, gfm):
+        a.setflags(write=False)
+    return CommGraph(names, adj, pins, gfm, links)
 
 
 def reachable(
@@ -133,7 +141,8 @@ def reachable(
 def check_assumption2(
     adj: np.ndarray, is_gfm: np.ndarray, pinned: np.ndarray, names: tuple[str, ...]
 ) -> None:
-    """Raise :class:`ConfigError` (field ``comm.edges``) unless Assumption 2 holds.
+    """Raise a :class:`~rhpc_env.errors.ConfigError` (field ``comm.edges``) unless Assumption 2
+    holds.
 
     GFMs: reached from SCADA over SCADA -> pinned GFM links and GFM -> GFM links only (the
     spanning tree rooted at node 0 of the SCADA + GFM subgraph). GFLs: each reached by a directed
@@ -142,20 +151,19 @@ def check_assumption2(
     is_gfm = np.asarray(is_gfm, dtype=bool)
     pinned = np.asarray(pinned, dtype=bool) & is_gfm
     if not pinned.any():
-        raise ConfigError("control.pinned: no GFM is pinned to SCADA (Assumption 2 needs one)")
+        raise refuse("control.pinned", "names of GFMs, at least one (Assumption 2 needs a GFM "
+                     "pinned to SCADA)", got="no GFM pinned")
     from_scada = reachable(adj, pinned, allowed=is_gfm)
     for k in np.flatnonzero(is_gfm & ~from_scada):
-        raise ConfigError(
-            f"comm.edges: GFM {names[k]!r} is not reachable from SCADA through the pinned GFMs "
+        raise refuse(
+            "comm.edges", f"links that reach every GFM from SCADA through the pinned GFMs "
             f"{[names[i] for i in np.flatnonzero(pinned)]} and GFM-GFM links (Assumption 2: "
-            "the SCADA + GFM subgraph needs a spanning tree rooted at SCADA)"
-        )
+            "the SCADA + GFM subgraph needs a spanning tree rooted at SCADA)",
+            got=f"GFM {names[k]!r} unreachable")
     from_gfm = reachable(adj, is_gfm)
     for k in np.flatnonzero(~is_gfm & ~from_gfm):
-        raise ConfigError(
-            f"comm.edges: GFL {names[k]!r} is not reachable by a directed path from any GFM "
-            "(Assumption 2)"
-        )
+        raise refuse("comm.edges", "links that reach every GFL by a directed path from a GFM "
+                     "(Assumption 2)", got=f"GFL {names[k]!r} unreachable")
 
 
 def components(adj: np.ndarray) -> list[tuple[int, ...]]:
@@ -174,20 +182,22 @@ def components(adj: np.ndarray) -> list[tuple[int, ...]]:
 
 
 def check_connected(adj: np.ndarray, names: tuple[str, ...]) -> None:
-    """Raise :class:`ConfigError` (field ``comm.edges``) unless the DGs' graph is one component
-    (its links in either direction; SCADA's pinning links do not join parts)."""
+    """Raise a :class:`~rhpc_env.errors.ConfigError` (field ``comm.edges``) unless the DGs'
+    graph is one component (its links in either direction; SCADA's pinning links do not join
+    parts)."""
     parts = components(adj)
     if len(parts) > 1:
         listed = " and ".join(str([names[k] for k in part]) for part in parts)
-        raise ConfigError(
-            f"comm.edges: the communication graph falls into {len(parts)} parts, {listed}: they "
-            "share nothing but SCADA's reference, so no consensus forms across them (Assumption "
-            "2 holds in each part when SCADA pins a GFM there); link the parts")
+        raise refuse(
+            "comm.edges", "links that join the DGs into one graph (parts share nothing but "
+            "SCADA's reference, so no consensus forms across them, though Assumption 2 holds in "
+            "each part when SCADA pins a GFM there; link the parts)",
+            got=f"{len(parts)} parts, {listed}")
 
 
 def check_wmsr(adj: np.ndarray, f: int, names: tuple[str, ...]) -> None:
-    """W-MSR's F against the graph (module docstring): a :class:`ConfigError` (field
-    ``control.wmsr_f``) when a node has 1 <= in-degree <= F, a warning for the nodes with
+    """W-MSR's F against the graph (module docstring): a :class:`~rhpc_env.errors.ConfigError`
+    (field ``control.wmsr_f``) when a node has 1 <= in-degree <= F, a warning for the nodes with
     F < in-degree < 2F + 1 and one when the graph is not (2F + 1)-robust (N <= 12)."""
     if f < 1:
         return
@@ -199,12 +209,12 @@ def check_wmsr(adj: np.ndarray, f: int, names: tuple[str, ...]) -> None:
 
     deaf = listens & (degree <= f)
     if deaf.any():
-        raise ConfigError(
-            f"control.wmsr_f = {f}: W-MSR drops up to F = {f} neighbour values above a node's "
-            f"own and F below, so a node with at most F in-neighbours drops every neighbour that "
-            f"differs from it and never moves toward them; these have at most F (in-degree in "
-            f"brackets): {listed(deaf)}. Allowed range is [0, {int(degree[listens].min()) - 1}] "
-            "for this graph")
+        raise refuse(
+            "control.wmsr_f", f"an integer in [0, {int(degree[listens].min()) - 1}] for this "
+            f"graph (W-MSR drops up to F neighbour values above a node's own and F below, so a "
+            f"node with at most F in-neighbours drops every neighbour that differs from it and "
+            f"never moves toward them; with F = {f} these have at most F, in-degree in "
+            f"brackets: {listed(deaf)})", f)
     thin = listens & (degree < 2 * f + 1)
     if thin.any():
         warnings.warn(
@@ -239,3 +249,8 @@ def r_robustness(adj: np.ndarray) -> int:
     disjoint = (masks[:, None] & masks[None, :]) == 0
     pair_reach = np.maximum(reach[:, None], reach[None, :])
     return int(pair_reach[disjoint].min())
+
+
+__all__ = ["MAX_BRUTE_FORCE_NODES", "CommGraph", "adjacency", "check_assumption2",
+           "check_connected", "check_wmsr", "comm_graph", "components", "r_robustness",
+           "reachable"]

@@ -1,11 +1,13 @@
 """The scripted FDI attacks of ``configs/attacks`` as policies over the attacker's action space.
 
 ``ScriptedAttackPolicy(env, "ramp")(obs)`` returns the action that makes the learned-attacker
-channel inject what :class:`rhpc_env.cyber.attacks.ScriptedAttack` would (same formulas, same
-start ``fdi.start_s``, on every valid slot), read from the observation alone: the step k from the
-``time`` feature (k = round(time * T)), the switch from ``active``, the current injection from
-``phi`` (rate form) and the true packet values from ``sent`` (replay). So a scripted attack can
-be evaluated, or used as a baseline or an opponent, exactly where a learned attacker would be.
+channel inject what :class:`rhpc_env.cyber.attacks.ScriptedAttack` would (its own waveform
+kernel, :meth:`~rhpc_env.cyber.attacks.ScriptedAttack.injection`, run on the observed slots; the
+same start ``fdi.start_s`` and first attacked step), read from the observation alone: the step
+k from the ``time`` feature (k = round(time * T)), the switch from ``active``, the current
+injection from ``phi`` (rate form) and the true packet values from ``sent`` (replay). So a
+scripted attack can be evaluated, or used as a baseline or an opponent, exactly where a learned
+attacker would be.
 
 Limits of the action space (documented, not hidden):
 
@@ -25,27 +27,29 @@ Limits of the action space (documented, not hidden):
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
 from rhpc_env.cyber.attacks import (
-    EXP_CAP,
-    KIND_PARAMS,
     AttackConfig,
-    covert_rate,
+    ScriptedAttack,
+    link_draws,
     list_attacks,
     load_attack,
 )
 from rhpc_env.policies._util import core_of
 
-_T_EPS = 1e-9
-
 
 class ScriptedAttackPolicy:
     """``policy(obs) -> action`` for one observation (D,) or a batch (B, D); ``reset()`` clears
-    the replay recording (call it at every episode start)."""
+    the replay recording (call it at every episode start).
+
+    The injection comes from :meth:`rhpc_env.cyber.attacks.ScriptedAttack.injection`, the sim's
+    own waveform kernel, on the observed slots (B, 1, S), attacking where ``active`` and on the
+    ``valid`` slots; ``sign`` and ``phase`` (S, 2) are the policy's draws
+    (:func:`rhpc_env.cyber.attacks.link_draws` from ``seed``).
+    """
 
     def __init__(self, env: Any, attack: str | AttackConfig, seed: int | None = None) -> None:
         core = core_of(env)
@@ -54,21 +58,11 @@ class ScriptedAttackPolicy:
         opt = core.options
         self.phi_max = float(opt.phi_max)
         self.form = opt.injection_form
-        self.dt, self.T, self.start_s, self.S = core.dt, core.T, core.start_s, core.S
+        self.dt, self.T, self.S = core.dt, core.T, core.S
         self.idx = core.obs_indices("attacker")
-        self.k_start = math.ceil((self.start_s - _T_EPS) / self.dt - 1e-9)
-        self.dims = np.asarray(self.cfg.dims, dtype=float) > 0
-        rng = np.random.default_rng(seed)
-        params = KIND_PARAMS[self.cfg.kind]
-        self.sign = np.ones((self.S, 2))
-        if self.cfg.random_sign and "random_sign" in params:
-            self.sign = 2.0 * rng.integers(0, 2, size=(self.S, 2)) - 1.0
-        self.phase = np.zeros((self.S, 2))
-        if self.cfg.random_phase and "random_phase" in params:
-            self.phase = rng.uniform(0.0, 2.0 * math.pi, size=(self.S, 2))
-        self.rate = covert_rate(self.cfg, core.cfg.detectors) if self.cfg.kind == "covert" \
-            else np.zeros(2)
-        self.record_steps = max(1, round(self.cfg.record_s / self.dt))
+        self.attack = ScriptedAttack(self.cfg, core.start_s, self.dt, core.cfg.detectors)
+        self.record_steps = self.attack.record_steps
+        self.sign, self.phase = link_draws(self.cfg, np.random.default_rng(seed), (self.S, 2))
         self._buffer: np.ndarray | None = None
 
     def reset(self) -> None:
@@ -79,37 +73,18 @@ class ScriptedAttackPolicy:
         o = np.atleast_2d(np.asarray(obs, dtype=np.float64))
         b = o.shape[0]
         k = np.rint(o[:, self.idx["time"]] * self.T).astype(np.int64)
-        t = k * self.dt
         on = o[:, self.idx["active"]] > 0.5
-        te = np.maximum(0.0, t - self.start_s)[:, None, None]
-        n_since = np.maximum(k - self.k_start, 0)
-        cfg = self.cfg
-        kind = cfg.kind
-        if kind == "bias":
-            val = cfg.a * self.sign * np.ones((b, 1, 1))
-        elif kind == "ramp":
-            val = cfg.a * te * self.sign
-        elif kind == "sinusoid":
-            val = cfg.a * np.sin(2.0 * math.pi * cfg.freq_hz * te + self.phase)
-        elif kind == "exponential":
-            expo = np.minimum(cfg.b_per_s * te, math.log(EXP_CAP / abs(cfg.a)))
-            val = cfg.a * np.exp(expo) * self.sign
-        elif kind == "covert":
-            val = self.rate * (n_since + 1)[:, None, None] * self.sign
-        else:  # replay
-            sent = o[:, self.idx["sent"]]
-            if self._buffer is None or self._buffer.shape[0] != b:
-                self._buffer = np.zeros((b, self.record_steps, self.S, 2))
-            recording = on & (n_since < self.record_steps)
-            slot = np.where(recording, n_since, (n_since - self.record_steps) % self.record_steps)
-            rows = np.arange(b)
-            self._buffer[rows[recording], slot[recording]] = sent[recording]
-            val = np.where(recording[:, None, None], 0.0, self._buffer[rows, slot] - sent)
-        if cfg.max_abs is not None and "max_abs" in KIND_PARAMS[kind]:
-            val = np.clip(val, -cfg.max_abs, cfg.max_abs)
         valid = o[:, self.idx["valid"]] > 0.5
-        mask = on[:, None, None] & valid[:, :, None] & self.dims
-        return np.where(mask, val, 0.0)
+        sent = np.ascontiguousarray(o[:, self.idx["sent"]])[:, None]
+        if self.cfg.kind == "replay" and (self._buffer is None or self._buffer.shape[0] != b):
+            self._buffer = np.zeros((b, self.record_steps, 1, self.S, 2))
+        per_member = (b, 1, self.S, 2)
+        phi = self.attack.injection(
+            k, k * self.dt, on, np.ascontiguousarray(np.broadcast_to(self.sign, per_member)),
+            np.ascontiguousarray(np.broadcast_to(self.phase, per_member)),
+            self._buffer if self.cfg.kind == "replay" else None, sent,
+            np.ascontiguousarray(valid[:, None]))
+        return phi[:, 0]
 
     def __call__(self, obs: Any) -> np.ndarray:
         o = np.asarray(obs, dtype=np.float64)
