@@ -13,7 +13,7 @@ from scipy.integrate import solve_ivp
 from rhpc_env.config import ConfigError, load_config
 from rhpc_env.grid import dynamics as dyn
 from rhpc_env.grid.dispatch import dispatch
-from rhpc_env.grid.network import gfm_source_net, write_gfm_source_row
+from rhpc_env.grid.dynamics import gfm_source_net, write_gfm_source_row
 from rhpc_env.grid.powerflow import build_feeder, solve
 from rhpc_env.lab.pandapower_reference import random_operating_points
 

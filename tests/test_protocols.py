@@ -5,6 +5,7 @@ graph, c = 0.5, pinning gain 1. GFL box of DG2/DG3 (P_DG 0.4 in [0.3, 0.5], Q_DG
 [0, 0.35]): P in [(0.3-0.4)/0.4, (0.5-0.4)/0.4] = [-0.25, 0.25], Q in [-1, 0.05/0.3 = 1/6].
 """
 
+import dataclasses
 import math
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 from rhpc_env.config import scenario_from_dict
 from rhpc_env.control.protocols import (
     activation,
+    advance,
     neighbour_activation,
     protocol_params,
     reference_update,
@@ -261,3 +263,39 @@ def test_every_protocol_finite_under_huge_injection(kind, inj):
     out, w = step(params, x, x, recv, np.zeros((1, 3, 3)), act, np.zeros((1, 2)))
     assert np.all(np.isfinite(out)) and np.all(np.isfinite(w))
     assert np.all(out[0, 1:] == 0.0)  # nodes untouched by the injection stay at 0
+
+
+@pytest.mark.parametrize("kind", ["rhpc", "traditional", "wmsr", "median"])
+def test_advance_is_step_reference_and_activation_in_one_call(kind):
+    """protocols.advance (the simulator's one call) gives exactly what step, reference_update
+    and activation give apart, for every kind, on random inputs with some GFLs on their box."""
+    rng = np.random.default_rng(5)
+    cfg = scenario(kinds=("gfm", "gfl", "gfl", "gfm", "gfl"), protocol=kind)
+    params = params_for(cfg)
+    b, n = 4, cfg.n_dg
+    x = rng.normal(0, 0.3, (b, n, 2))
+    s = rng.normal(0, 0.3, (b, n, 2))
+    recv = rng.normal(0, 0.5, (b, n, n, 2))
+    scores = rng.normal(0, 1, (b, n, n))
+    active = (rng.random((b, n, n, 2)) < 0.7).astype(float)
+    ref = rng.normal(0, 0.2, (b, 2))
+    x_pcc = rng.normal(0, 0.2, (b, 2))
+    a_pcc = np.array([1.0, 0.0, 1.0, 0.0])
+    s_next, weights, ref_next, act = advance(params, x, s, recv, scores, active, ref, x_pcc,
+                                             a_pcc)
+    want_s, want_w = step(params, x, s, recv, scores, active, ref)
+    np.testing.assert_array_equal(s_next, want_s)
+    np.testing.assert_array_equal(weights, want_w)
+    np.testing.assert_array_equal(ref_next, reference_update(x, x_pcc, a_pcc, params.pinned))
+    np.testing.assert_array_equal(act, activation(s_next, params))
+    if kind != "traditional":
+        assert (act == 0).any()  # some GFL on its box: the flags are not trivially all ones
+
+
+def test_advance_needs_a_pinned_gfm():
+    """An empty N0 (no config gives one: only a hand-built ProtocolParams) is refused."""
+    params = dataclasses.replace(params_for(scenario()), pinned=np.zeros(3, dtype=bool))
+    x = np.zeros((1, 3, 2))
+    with pytest.raises(ValueError, match="pinned set N0 is empty"):
+        advance(params, x, x, np.zeros((1, 3, 3, 2)), np.zeros((1, 3, 3)),
+                np.ones((1, 3, 3, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.ones(1))

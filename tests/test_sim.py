@@ -141,6 +141,8 @@ def test_non_converged_member_is_frozen_and_flagged():
 
 
 def test_attack_free_trajectories_shape():
+    from rhpc_env.lab.trajectories import attack_free_trajectories
+
     cfg = load_config("islanded")
-    out = sim.attack_free_trajectories(cfg, [0, 1], 30)
+    out = attack_free_trajectories(cfg, [0, 1], 30)
     assert out.shape == (2, 31, cfg.n_dg, 2) and np.isfinite(out).all()

@@ -27,6 +27,10 @@ features (+-inf and |v| > 1e15 clipped to +-1e15, NaN to +1e15; see
 :mod:`rhpc_env.control.attention`), and excluded entries are skipped, never multiplied by 0,
 so every output is finite even under an injection of 1e12 or inf.
 
+The SCADA reference (eq. ref_update, :func:`reference_update`) and the activation flags
+(eq. activation, :func:`activation`) are here too; :func:`advance` gives the step, both and
+the weights in one compiled call, as the simulator needs them.
+
 Implementation: one compiled kernel (numba) per call loops over (batch, receiver, dimension,
 sender); the per-row rules (softmax, W-MSR, median, the weighted sum) are shared helpers, also
 behind the array functions of the same names.
@@ -39,6 +43,7 @@ limits the config gives them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal
 
 import numba
@@ -76,6 +81,17 @@ class ProtocolParams:
     @property
     def n(self) -> int:
         return self.adj.shape[0]
+
+    @cached_property
+    def packed(self) -> tuple:
+        """The constants as the compiled step reads them, built once: (kind code, renormalise,
+        c, wmsr_f, b, is_gfm, lo, hi, adj, pinned, boundary_tol, whether there is an
+        activation). Raises ValueError for an unknown kind."""
+        if self.kind not in KINDS:
+            raise ValueError(f"unknown protocol {self.kind!r}; kinds are {list(KINDS)}")
+        return (KINDS.index(self.kind), self.renormalise, self.c, self.wmsr_f, self.b,
+                self.is_gfm, self.lo, self.hi, self.adj, self.pinned, self.boundary_tol,
+                self.kind != "traditional")
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -251,63 +267,96 @@ def _weighted_row(weights, values) -> float:  # pragma: no cover (compiled)
 
 
 @numba.njit(cache=True)
-def _step_kernel(kind, renormalise, c, f, gain, is_gfm, lo, hi, adj, x, s, recv, scores,
-                 nbr_active, ref):  # pragma: no cover (compiled)
-    """The protocol step for every receiver and dimension; see :func:`step`."""
+def _step_row(consts, x, s, recv, scores, nbr_active, ref, bb, scratch, s_next,
+              weights):  # pragma: no cover (compiled)
+    """Row bb of the protocol step (s_next (B, N, 2), weights (B, N, N, 2)) for every receiver
+    and dimension; ``consts``: :attr:`ProtocolParams.packed`; see :func:`step`."""
+    kind, renormalise, c, f, gain, is_gfm, lo, hi, adj = consts[:9]
+    values, cand, active, w, w_all, keys = scratch
+    n = x.shape[1]
+    for i in range(n):
+        gfm = is_gfm[i]
+        if kind == RHPC or kind == TRADITIONAL:  # the softmax over all of i's links
+            softmax_row(scores[bb, i], adj[i], w_all)
+        for m in range(2):
+            every_link = True  # whether the candidates are all of i's links
+            for j in range(n):
+                values[j] = clean_value(recv[bb, i, j, m]) if adj[i, j] else 0.0
+                active[j] = adj[i, j] and nbr_active[bb, i, j, m] > 0.5  # NaN: inactive
+                cand[j] = active[j] if gfm and kind != TRADITIONAL else adj[i, j]
+                every_link = every_link and cand[j] == adj[i, j]
+            xi = x[bb, i, m]
+            if kind == WMSR:
+                has_any = _wmsr_row(values, xi, cand, f, keys, w)
+            elif kind == MEDIAN:
+                has_any = _median_row(values, cand, keys, w)
+            elif kind == RHPC and not renormalise:  # the literal form: times A^ac for GFMs
+                has_any = False
+                for j in range(n):
+                    w[j] = 0.0 if gfm and not active[j] else w_all[j]
+                    has_any = has_any or cand[j]
+            elif every_link:  # the softmax over the candidates is the one over all links
+                has_any = False
+                for j in range(n):
+                    w[j] = w_all[j]
+                    has_any = has_any or cand[j]
+            else:
+                has_any = softmax_row(scores[bb, i], cand, w)
+            consensus = _weighted_row(w, values) if has_any else xi
+            if gfm:
+                track = gain[i] * (clean_value(ref[bb, m]) - xi) if gain[i] > 0 else 0.0
+                out = (1.0 - c) * xi + c * consensus + c * track
+            elif kind == TRADITIONAL:
+                out = s[bb, i, m] + c * (consensus - xi)
+            else:  # the projection on X_i (NaN stays NaN, as np.clip)
+                out = (1.0 - c) * xi + c * consensus
+                if out < lo[i, m]:
+                    out = lo[i, m]
+                if out > hi[i, m]:
+                    out = hi[i, m]
+            s_next[bb, i, m] = out
+            for j in range(n):
+                weights[bb, i, j, m] = w[j]
+
+
+@numba.njit(cache=True)
+def _scratch(n):  # pragma: no cover (compiled)
+    """The per-row work arrays of :func:`_step_row`: values, cand, active, w, w_all, keys."""
+    return (np.empty(n), np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_), np.empty(n),
+            np.empty(n), np.empty(n))
+
+
+@numba.njit(cache=True)
+def _step_kernel(consts, x, s, recv, scores, nbr_active, ref):  # pragma: no cover (compiled)
+    """The protocol step of every row; see :func:`step`."""
     b, n = x.shape[0], x.shape[1]
     s_next = np.empty((b, n, 2))
     weights = np.empty((b, n, n, 2))
-    values = np.empty(n)
-    cand = np.empty(n, dtype=np.bool_)
-    active = np.empty(n, dtype=np.bool_)
-    w = np.empty(n)
-    w_all = np.empty(n)
-    keys = np.empty(n)
+    scratch = _scratch(n)
     for bb in range(b):
-        for i in range(n):
-            gfm = is_gfm[i]
-            if kind == RHPC or kind == TRADITIONAL:  # the softmax over all of i's links
-                softmax_row(scores[bb, i], adj[i], w_all)
-            for m in range(2):
-                every_link = True  # whether the candidates are all of i's links
-                for j in range(n):
-                    values[j] = clean_value(recv[bb, i, j, m]) if adj[i, j] else 0.0
-                    active[j] = adj[i, j] and nbr_active[bb, i, j, m] > 0.5  # NaN: inactive
-                    cand[j] = active[j] if gfm and kind != TRADITIONAL else adj[i, j]
-                    every_link = every_link and cand[j] == adj[i, j]
-                xi = x[bb, i, m]
-                if kind == WMSR:
-                    has_any = _wmsr_row(values, xi, cand, f, keys, w)
-                elif kind == MEDIAN:
-                    has_any = _median_row(values, cand, keys, w)
-                elif kind == RHPC and not renormalise:  # the literal form: times A^ac for GFMs
-                    has_any = False
-                    for j in range(n):
-                        w[j] = 0.0 if gfm and not active[j] else w_all[j]
-                        has_any = has_any or cand[j]
-                elif every_link:  # the softmax over the candidates is the one over all links
-                    has_any = False
-                    for j in range(n):
-                        w[j] = w_all[j]
-                        has_any = has_any or cand[j]
-                else:
-                    has_any = softmax_row(scores[bb, i], cand, w)
-                consensus = _weighted_row(w, values) if has_any else xi
-                if gfm:
-                    track = gain[i] * (clean_value(ref[bb, m]) - xi) if gain[i] > 0 else 0.0
-                    out = (1.0 - c) * xi + c * consensus + c * track
-                elif kind == TRADITIONAL:
-                    out = s[bb, i, m] + c * (consensus - xi)
-                else:  # the projection on X_i (NaN stays NaN, as np.clip)
-                    out = (1.0 - c) * xi + c * consensus
-                    if out < lo[i, m]:
-                        out = lo[i, m]
-                    if out > hi[i, m]:
-                        out = hi[i, m]
-                s_next[bb, i, m] = out
-                for j in range(n):
-                    weights[bb, i, j, m] = w[j]
+        _step_row(consts, x, s, recv, scores, nbr_active, ref, bb, scratch, s_next, weights)
     return s_next, weights
+
+
+@numba.njit(cache=True)
+def _advance_kernel(consts, x, s, recv, scores, nbr_active, ref, x_pcc,
+                    a_pcc):  # pragma: no cover (compiled)
+    """Per row: the protocol step, ref(k+1) from x(k) and the activation flags of s(k+1) (all
+    ones without an activation); also |N0|. See :func:`advance`."""
+    pinned, tol, activate = consts[9:]
+    is_gfm, lo, hi = consts[5], consts[6], consts[7]
+    b, n = x.shape[0], x.shape[1]
+    s_next = np.empty((b, n, 2))
+    weights = np.empty((b, n, n, 2))
+    ref_next = np.empty((b, 2))
+    act = np.ones((b, n, 2))
+    scratch = _scratch(n)
+    for bb in range(b):
+        _step_row(consts, x, s, recv, scores, nbr_active, ref, bb, scratch, s_next, weights)
+        reference_row(x, x_pcc, a_pcc, pinned, bb, ref_next)
+        if activate:
+            activation_row(s_next, bb, lo, hi, tol, is_gfm, act)
+    return s_next, weights, ref_next, act, pinned_count(pinned)
 
 
 _NO_SCORES = np.zeros((1, 1, 1))
@@ -331,21 +380,16 @@ def step(
     ref (B, 2) the SCADA reference Delta x^ref(k) (eq. ref_update). GFL: eq. ctrl_gfl; GFM: eq.
     ctrl_gfm; see the module docstring for each kind.
     """
-    if params.kind not in KINDS:
-        raise ValueError(f"unknown protocol {params.kind!r}; kinds are {list(KINDS)}")
-    kind = KINDS.index(params.kind)
+    consts = params.packed
+    kind = consts[0]
     x = np.ascontiguousarray(x, dtype=float)
     b, n = x.shape[0], params.n
     if x.shape != (b, n, 2):
         raise ValueError(f"x must have shape (B, {n}, 2), got {x.shape}")
-    recv = _full(recv, (b, n, n, 2), float)
-    nbr_active = _full(nbr_active, (b, n, n, 2), float)
-    ref = _full(ref, (b, 2), float)
     s = _full(s, (b, n, 2), float) if kind == TRADITIONAL else x
     scores = _full(scores, (b, n, n), float) if kind in (RHPC, TRADITIONAL) else _NO_SCORES
-    return _step_kernel(kind, params.renormalise, params.c, params.wmsr_f, params.b,
-                        params.is_gfm, params.lo, params.hi, params.adj, x, s, recv, scores,
-                        nbr_active, ref)
+    return _step_kernel(consts, x, s, _full(recv, (b, n, n, 2), float), scores,
+                        _full(nbr_active, (b, n, n, 2), float), _full(ref, (b, 2), float))
 
 
 def _full(a, shape: tuple[int, ...], dtype: type) -> np.ndarray:
@@ -401,6 +445,26 @@ def reference_update(
     a_pcc = _full(np.asarray(a_pcc, dtype=float).reshape(-1), (b,), float)
     ref, n0 = _reference_kernel(x, _full(x_pcc, (b, 2), float), a_pcc,
                                 readonly(np.ascontiguousarray(pinned, dtype=bool)))
+    return _defined(ref, n0)
+
+
+def _defined(ref: np.ndarray, n0: int) -> np.ndarray:
+    """``ref``, if the pinned set N0 (of size ``n0``) defines it."""
     if n0 == 0:
         raise ValueError("the pinned set N0 is empty: the reference is undefined")
     return ref
+
+
+def advance(
+    params: ProtocolParams, x: np.ndarray, s: np.ndarray, recv: np.ndarray,
+    scores: np.ndarray, nbr_active: np.ndarray, ref: np.ndarray, x_pcc: np.ndarray,
+    a_pcc: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The whole protocol stage of a step in one compiled call: s(k+1) and the weights
+    (:func:`step`), the next SCADA reference (B, 2) from x(k) (:func:`reference_update`, x_pcc
+    (B, 2), a_pcc (B,) float 0/1) and the activation flags (B, N, 2) of s(k+1)
+    (:func:`activation`). The inputs are taken as the simulator holds them, float arrays at
+    full shape, not broadcast or checked (:func:`step` is the checked form)."""
+    s_next, weights, ref_next, act, n0 = _advance_kernel(params.packed, x, s, recv, scores,
+                                                         nbr_active, ref, x_pcc, a_pcc)
+    return s_next, weights, _defined(ref_next, n0), act

@@ -21,12 +21,17 @@ Two methods (``tertiary.method``):
 
 Either way a base |P_DG| or |Q_DG| below ``min_base`` (the standardized increment would blow up)
 or an infeasible OPF raises :class:`DispatchError`.
+
+The standardized increments around the dispatch are here too, compiled for the simulator:
+x = (output - base) / |base| of the DGs and the PCC (:func:`increments`) and back, the setpoints
+of commanded increments s clipped to the DGs' limits (:func:`setpoints`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import pandapower as pp
 
@@ -127,3 +132,57 @@ def _opf_setpoints(
             "limits cannot cover load plus losses"
         ) from err
     return net.res_sgen.p_mw.values.copy(), net.res_sgen.q_mvar.values.copy()
+
+
+@numba.njit(cache=True)
+def setpoint_row(s_next, bb, limits, p_prev, q_prev, p_cmd, q_cmd):  # pragma: no cover (compiled)
+    """Row bb of :func:`setpoints` into p_cmd, q_cmd (B, N)."""
+    p_base, q_base, p_lim, q_lim, is_gfm, alpha = limits
+    for i in range(p_prev.shape[1]):
+        p = p_base[i] + s_next[bb, i, 0] * abs(p_base[i])
+        q = q_base[i] + s_next[bb, i, 1] * abs(q_base[i])
+        p = min(max(p, p_lim[i, 0]), p_lim[i, 1]) if p == p else p  # np.clip keeps NaN
+        q = min(max(q, q_lim[i, 0]), q_lim[i, 1]) if q == q else q
+        if alpha >= 0 and not is_gfm[i]:
+            p = p_prev[bb, i] + alpha * (p - p_prev[bb, i])
+            q = q_prev[bb, i] + alpha * (q - q_prev[bb, i])
+        p_cmd[bb, i] = p
+        q_cmd[bb, i] = q
+
+
+@numba.njit(cache=True)
+def setpoints(s_next, limits, p_prev, q_prev):  # pragma: no cover (compiled)
+    """DG injections (MW, MVAr) from s(k+1): clipped to the ``limits`` (P_DG, Q_DG, P limits,
+    Q limits, is_gfm, alpha), GFLs lagged by alpha (-1: no lag) from ``p_prev``, ``q_prev``."""
+    b, n = p_prev.shape
+    p_cmd = np.empty((b, n))
+    q_cmd = np.empty((b, n))
+    for bb in range(b):
+        setpoint_row(s_next, bb, limits, p_prev, q_prev, p_cmd, q_cmd)
+    return p_cmd, q_cmd
+
+
+@numba.njit(cache=True)
+def increment_row(measured, bb, bases, x, x_pcc):  # pragma: no cover (compiled)
+    """Row bb of x (B, N, 2) = (output - base) / |base| and of x_pcc (B, 2) from the
+    ``measured`` (P, Q, P_pcc, Q_pcc) and the ``bases`` of :attr:`rhpc_env.sim.SimParams.bases`."""
+    p_dg, q_dg, p_pcc, q_pcc = measured
+    p_base, q_base, plan_p, plan_q, pcc_usable, pcc_base = bases
+    for i in range(p_dg.shape[1]):
+        x[bb, i, 0] = (p_dg[bb, i] - p_base[i]) / abs(p_base[i])
+        x[bb, i, 1] = (q_dg[bb, i] - q_base[i]) / abs(q_base[i])
+    dev = (p_pcc[bb] - plan_p, q_pcc[bb] - plan_q)
+    for m in range(2):
+        x_pcc[bb, m] = dev[m] / max(pcc_base[m], 1e-12) if pcc_usable[m] else 0.0
+
+
+@numba.njit(cache=True)
+def increments(p_dg, q_dg, p_pcc, q_pcc, bases):  # pragma: no cover (compiled)
+    """x (B, N, 2) and x_pcc (B, 2) of every row (:func:`increment_row`)."""
+    b, n = p_dg.shape
+    x = np.empty((b, n, 2))
+    x_pcc = np.empty((b, 2))
+    measured = (p_dg, q_dg, p_pcc, q_pcc)
+    for bb in range(b):
+        increment_row(measured, bb, bases, x, x_pcc)
+    return x, x_pcc

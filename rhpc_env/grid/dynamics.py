@@ -2,9 +2,11 @@
 
 ``../shared/DESIGN.md`` section 2b. B microgrids are integrated at once, ``substeps`` sub-steps of
 h = dt / substeps per secondary step (default 1: h = dt = 10 ms), with the network algebraic at
-every stage of every sub-step. The simulator
-(:mod:`rhpc_env.sim`) calls it under ``physics: dynamic``; its parameters are the config's
-``dynamics`` section (:class:`rhpc_env.config.DynamicsParams`, re-exported here).
+every stage of every sub-step. The simulator calls it under ``physics: dynamic`` through
+:class:`rhpc_env.grid.physics.Dynamic`; its parameters are the config's ``dynamics`` section
+(:class:`rhpc_env.config.DynamicsParams`, re-exported here). :func:`initialise`, :func:`step`
+and :func:`solve_network` return the one :class:`~rhpc_env.grid.powerflow.GridResult` (its GFM
+fields set); :func:`gfm_source_net` is the model's network for pandapower (cross-checks).
 
 Units: powers in MW / MVAr (network solve in pu on the feeder's ``sn_mva`` = 10 MVA), voltages in
 pu of 12.66 kV, angles in rad, frequency deviations in Hz (nominal f_0 = 60 Hz for case33bw; only
@@ -104,9 +106,11 @@ from functools import cached_property
 
 import numba
 import numpy as np
+import pandapower as pp
 
 from rhpc_env.config import DynamicsParams, ScenarioConfig
-from rhpc_env.grid.powerflow import FeederModel, PowerFlowResult, build_feeder, solve
+from rhpc_env.grid.network import make_net
+from rhpc_env.grid.powerflow import FeederModel, GridResult, build_feeder, solve
 
 TWO_PI = 2.0 * math.pi
 STAGE_TOL_FACTOR = 100.0
@@ -209,15 +213,16 @@ class DynamicModel:
 
     @cached_property
     def output_width(self) -> int:
-        return 2 * self.feeder.n_bus + 2 * self.feeder.n_dg + 5 + self.n_gfm
+        return 2 * self.feeder.n_bus + 2 * self.feeder.n_dg + 7 + self.n_gfm
 
     @cached_property
     def output_columns(self) -> tuple[slice | int, ...]:
         """Columns of the packed float outputs of :func:`_advance`: vm, va, p_dg, q_dg (slices),
-        p_pcc, q_pcc, p_loss, q_loss, f_coi (one column each, an index) and f_gfm (a slice)."""
+        p_pcc, q_pcc, p_loss, q_loss, f_coi (one column each, an index), f_gfm (a slice) and
+        the mismatch P, Q (a column each)."""
         n_bus, n_dg = self.feeder.n_bus, self.feeder.n_dg
-        ends = np.cumsum([0, n_bus, n_bus, n_dg, n_dg, 1, 1, 1, 1, 1, self.n_gfm])
-        return tuple(int(a) if b - a == 1 and 4 <= k <= 8 else slice(int(a), int(b))
+        ends = np.cumsum([0, n_bus, n_bus, n_dg, n_dg, 1, 1, 1, 1, 1, self.n_gfm, 1, 1])
+        return tuple(slice(int(a), int(b)) if k in (0, 1, 2, 3, 9) else int(a)
                      for k, (a, b) in enumerate(zip(ends[:-1], ends[1:], strict=True)))
 
 
@@ -242,38 +247,9 @@ class DynamicsState:
     v: np.ndarray
 
 
-@dataclass
-class DynamicsOutput:
-    """The network at the end of a step (fields as in ``PowerFlowResult`` where they coincide).
-
-    Attributes:
-        vm_pu, va_degree: (B, n_bus); islanded angles are in the reference GFM's E frame.
-        p_dg_mw, q_dg_mvar: (B, n_dg) each DG's injection at its bus (GFM: P_e, Q_e).
-        p_pcc_mw, q_pcc_mvar: (B,) import at the PCC (0 islanded).
-        p_loss_mw, q_loss_mvar: (B,) supplied minus load.
-        freq_dev_hz: (B,) islanded the centre-of-inertia deviation, grid-connected 0.
-        freq_gfm_hz: (B, n_gfm) each GFM's deviation m_p (P_set - P_m).
-        e: (B, n_gfm) complex internal voltages E (pu).
-        current_limited: (B, n_gfm) bool, the current cap acted at some stage of the step.
-        converged: (B,) bool, every network solve of the step converged (False rows are frozen
-            at the failing stage and must not be trusted).
-        iterations: the most fixed-point iterations of one solve.
-    """
-
-    vm_pu: np.ndarray
-    va_degree: np.ndarray
-    p_dg_mw: np.ndarray
-    q_dg_mvar: np.ndarray
-    p_pcc_mw: np.ndarray
-    q_pcc_mvar: np.ndarray
-    p_loss_mw: np.ndarray
-    q_loss_mvar: np.ndarray
-    freq_dev_hz: np.ndarray
-    freq_gfm_hz: np.ndarray
-    e: np.ndarray
-    current_limited: np.ndarray
-    converged: np.ndarray
-    iterations: int
+DynamicsOutput = GridResult
+"""The old name of the dynamic model's result, now the one :class:`GridResult` (its GFM fields
+``freq_gfm_hz``, ``e`` and ``current_limited`` set)."""
 
 
 def build_dynamics(
@@ -403,7 +379,7 @@ def _magnitude(a):  # pragma: no cover (compiled)
 def initialise(
     model: DynamicModel, p_load_mw: np.ndarray, q_load_mvar: np.ndarray, p_set_mw: np.ndarray,
     q_set_mvar: np.ndarray,
-) -> tuple[DynamicsState, DynamicsOutput]:
+) -> tuple[DynamicsState, GridResult]:
     """The equilibrium at loads (B, n_bus) and setpoints (B, n_dg) (all derivatives zero).
 
     The quasi-static power flow (``powerflow.solve``) at the setpoints (GFL commands clipped)
@@ -437,7 +413,7 @@ def initialise(
 def step(
     model: DynamicModel, state: DynamicsState, p_load_mw: np.ndarray, q_load_mvar: np.ndarray,
     p_set_mw: np.ndarray, q_set_mvar: np.ndarray,
-) -> tuple[DynamicsState, DynamicsOutput]:
+) -> tuple[DynamicsState, GridResult]:
     """One secondary step (``substeps`` sub-steps of the scheme) at loads (B, n_bus) and setpoints
     (B, n_dg; GFM: P_set, Q_set, GFL: the commands, clipped here), all held over the step."""
     return _run(model, state, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar,
@@ -447,40 +423,9 @@ def step(
 def solve_network(
     model: DynamicModel, state: DynamicsState, p_load_mw: np.ndarray, q_load_mvar: np.ndarray,
     p_set_mw: np.ndarray, q_set_mvar: np.ndarray,
-) -> DynamicsOutput:
+) -> GridResult:
     """The network alone at ``state`` (no time advance), warm-started from ``state.v``."""
     return _run(model, state, p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, 0)[1]
-
-
-def as_powerflow(
-    out: DynamicsOutput, v: np.ndarray, p_load_mw: np.ndarray, q_load_mvar: np.ndarray,
-    p_cmd_mw: np.ndarray, q_cmd_mvar: np.ndarray,
-) -> PowerFlowResult:
-    """``out`` as the quasi-static result the simulator reads (``v``: the state's complex bus
-    voltages; loads and clipped commands (B, .) of the step). ``mismatch_*`` is what the DGs
-    supply beyond their commands, sum_i (P_i - P_cmd,i): the quasi-static value in both modes
-    (islanded the GFMs' droop share, grid-connected 0) once settled."""
-    mismatch = _mismatch(out.p_dg_mw, np.ascontiguousarray(p_cmd_mw, dtype=float),
-                         out.q_dg_mvar, np.ascontiguousarray(q_cmd_mvar, dtype=float))
-    return PowerFlowResult(
-        vm_pu=out.vm_pu, va_degree=out.va_degree, p_dg_mw=out.p_dg_mw, q_dg_mvar=out.q_dg_mvar,
-        p_pcc_mw=out.p_pcc_mw, q_pcc_mvar=out.q_pcc_mvar, p_loss_mw=out.p_loss_mw,
-        q_loss_mvar=out.q_loss_mvar, mismatch_p_mw=mismatch[0], mismatch_q_mvar=mismatch[1],
-        freq_dev_hz=out.freq_dev_hz,
-        v_complex=v, p_load_mw=p_load_mw, q_load_mvar=q_load_mvar, converged=out.converged,
-        iterations=out.iterations)
-
-
-@numba.njit(cache=True)
-def _mismatch(p_dg, p_cmd, q_dg, q_cmd):  # pragma: no cover (compiled)
-    """(2, B): per row sum_i (P_i - P_cmd,i) and the same for Q (one call: less overhead than
-    numpy's four)."""
-    out = np.zeros((2, p_dg.shape[0]))
-    for b in range(p_dg.shape[0]):
-        for i in range(p_dg.shape[1]):
-            out[0, b] += p_dg[b, i] - p_cmd[b, i]
-            out[1, b] += q_dg[b, i] - q_cmd[b, i]
-    return out
 
 
 def _clip_commands(
@@ -497,10 +442,12 @@ def _clip_commands(
 def _run(
     model: DynamicModel, state: DynamicsState, p_load: np.ndarray, q_load: np.ndarray,
     p_set: np.ndarray, q_set: np.ndarray, n_sub: int,
-) -> tuple[DynamicsState, DynamicsOutput]:
+) -> tuple[DynamicsState, GridResult]:
     """``n_sub`` sub-steps in one compiled call, and the network at the end state. The outputs
     are allocated here (one compiled call returns nothing but the iteration count: boxing
-    arrays out of numba costs more than allocating them), the packed ones sliced into views."""
+    arrays out of numba costs more than allocating them), the packed ones sliced into views.
+    The mismatch is taken against the setpoints as passed (the simulator passes the GFL
+    commands clipped)."""
     batch, n_gfm, n_gfl = p_load.shape[0], model.n_gfm, len(model.gfl_dg)
     new = DynamicsState(np.empty((batch, n_gfm)), np.empty((batch, n_gfm)),
                         np.empty((batch, n_gfm)), np.empty((batch, n_gfl)),
@@ -509,26 +456,32 @@ def _run(
     packed = np.empty((batch, model.output_width))
     e = np.empty((batch, n_gfm), dtype=complex)
     flags = np.empty((batch, n_gfm + 1), dtype=np.bool_)
-    its = _advance(*(np.ascontiguousarray(a, dtype=float) for a in (
+    start = tuple(np.ascontiguousarray(a, dtype=float) for a in (
         state.p_m_mw, state.q_m_mvar, state.delta_rad, state.p_gfl_mw, state.q_gfl_mvar,
-        state.v_0_pu, p_load, q_load, p_set, q_set)), np.ascontiguousarray(state.v, dtype=complex),
-        n_sub, model.h_s, *model.packed, new.p_m_mw, new.q_m_mvar, new.delta_rad, new.p_gfl_mw,
-        new.q_gfl_mvar, new.v, e, packed, flags)
-    vm, va, p_dg, q_dg, p_pcc, q_pcc, p_loss, q_loss, f_coi, f_gfm = (
+        state.v_0_pu)) + (np.ascontiguousarray(state.v, dtype=complex),)
+    inputs = tuple(np.ascontiguousarray(a, dtype=float) for a in (p_load, q_load, p_set, q_set))
+    outputs = (new.p_m_mw, new.q_m_mvar, new.delta_rad, new.p_gfl_mw, new.q_gfl_mvar, new.v, e,
+               packed, flags)
+    its = _advance(start, inputs, n_sub, model.h_s, model.packed, outputs)
+    vm, va, p_dg, q_dg, p_pcc, q_pcc, p_loss, q_loss, f_coi, f_gfm, m_p, m_q = (
         packed[:, c] for c in model.output_columns)
-    return new, DynamicsOutput(vm, va, p_dg, q_dg, p_pcc, q_pcc, p_loss, q_loss, f_coi, f_gfm,
-                               e, flags[:, :n_gfm], flags[:, n_gfm], its)
+    return new, GridResult(
+        vm_pu=vm, va_degree=va, p_dg_mw=p_dg, q_dg_mvar=q_dg, p_pcc_mw=p_pcc, q_pcc_mvar=q_pcc,
+        p_loss_mw=p_loss, q_loss_mvar=q_loss, mismatch_p_mw=m_p, mismatch_q_mvar=m_q,
+        freq_dev_hz=f_coi, v_complex=new.v, p_load_mw=p_load, q_load_mvar=q_load,
+        converged=flags[:, n_gfm], iterations=its, freq_gfm_hz=f_gfm, e=e,
+        current_limited=flags[:, :n_gfm])
 
 
 @numba.njit(cache=True)
-def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, p_load, q_load, p_set, q_set, v, n_sub, h,
-             ci, cf, cc, rk, o_pm, o_qm, o_dl, o_pl, o_ql, o_v, o_e, out,
-             flags):  # pragma: no cover (compiled)
-    """``n_sub`` sub-steps of the explicit Runge-Kutta scheme ``rk`` on every row, then the
-    outputs at the end state (module docstring), into the ``o_*`` state arrays, E (``o_e``),
-    the packed float outputs ``out`` [vm | va | p_dg | q_dg | p_pcc, q_pcc, p_loss, q_loss,
-    f_coi | f_gfm] and ``flags`` [current_limited | converged]. Constants packed by
-    :attr:`DynamicModel.packed`. Returns the most iterations of one solve.
+def _advance(start, inputs, n_sub, h, packed, outputs):  # pragma: no cover (compiled)
+    """``n_sub`` sub-steps of the explicit Runge-Kutta scheme ``rk`` on every row from the
+    ``start`` state (p_m, q_m, delta, p_gfl, q_gfl, v_0, v) at the ``inputs`` (p_load, q_load,
+    p_set, q_set), then the outputs at the end state (module docstring) into ``outputs``: the
+    ``o_*`` state arrays, E (``o_e``), the packed float outputs ``out`` [vm | va | p_dg | q_dg |
+    p_pcc, q_pcc, p_loss, q_loss, f_coi | f_gfm | mismatch P, Q] and ``flags``
+    [current_limited | converged]. Constants ``packed`` by :attr:`DynamicModel.packed` (ci, cf,
+    cc, rk). Returns the most iterations of one solve.
 
     A row's solves run in one loop (solve 0 at the start state, then stage i of sub-step s),
     each: the stage's state x = ``xx[xi]`` (5, .) = [P_m, Q_m, delta, P, Q] (0: the sub-step's
@@ -555,6 +508,10 @@ def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, p_load, q_load, p_set, q_set, v
     every column of L has at most one entry (a tree), ``parent`` / ``l_par`` hold it (-1:
     none) and the loops skip the column pointers; ``parent[0] == -2`` otherwise. A solve that
     reaches the iteration cap or a NaN fails the row (its = -1)."""
+    p_m, q_m, delta, p_gfl, q_gfl, v_0, v = start
+    p_load, q_load, p_set, q_set = inputs
+    ci, cf, cc, rk = packed
+    o_pm, o_qm, o_dl, o_pl, o_ql, o_v, o_e, out, flags = outputs
     n, nnz, n_gfm, n_gfl, slack, ref, max_iter, n_bus = (ci[0], ci[1], ci[2], ci[3], ci[4],
                                                            ci[5], ci[6], ci[7])
     o = 8
@@ -761,14 +718,14 @@ def _advance(p_m, q_m, delta, p_gfl, q_gfl, v_0, p_load, q_load, p_set, q_set, v
                     r, 0, 2, g]
             for g in range(n_gfl):
                 o_pl[b, g], o_ql[b, g] = xx[r, 0, 3, g], xx[r, 0, 4, g]
-            _row_outputs(out, b, o_v, slack, y_slack, p_load, q_load, gfm_dg, gfl_dg, s_e, r,
-                         o_pl, o_ql, m_p, pset, o_pm, ref, sn, n_dg)
+            _row_outputs(out, b, o_v, slack, y_slack, p_load, q_load, p_set, q_set, gfm_dg,
+                         gfl_dg, s_e, r, o_pl, o_ql, m_p, pset, o_pm, ref, sn, n_dg)
     return most
 
 
 @numba.njit(cache=True, inline="always")
-def _row_outputs(out, b, v, slack, y_slack, p_load, q_load, gfm_dg, gfl_dg, s_e, r, pl, ql,
-                 m_p, pset, pm, ref, sn, n_dg):  # pragma: no cover (compiled)
+def _row_outputs(out, b, v, slack, y_slack, p_load, q_load, p_set, q_set, gfm_dg, gfl_dg, s_e,
+                 r, pl, ql, m_p, pset, pm, ref, sn, n_dg):  # pragma: no cover (compiled)
     """Row ``b``'s packed outputs (layout in :func:`_advance`) from its solved network."""
     n_bus, n_gfm = v.shape[1], gfm_dg.shape[0]
     base = 2 * n_bus + 2 * n_dg
@@ -805,3 +762,48 @@ def _row_outputs(out, b, v, slack, y_slack, p_load, q_load, gfm_dg, gfl_dg, s_e,
         out[b, base + 5 + g] = m_p[g] * (pset[r, g] - pm[b, g])
         if ref >= 0:
             out[b, base + 4] += (pset[r, g] - pm[b, g]) / inv_mp_sum
+    mismatch_p = mismatch_q = 0.0
+    for i in range(n_dg):
+        mismatch_p += out[b, 2 * n_bus + i] - p_set[b, i]
+        mismatch_q += out[b, 2 * n_bus + n_dg + i] - q_set[b, i]
+    out[b, base + 5 + n_gfm], out[b, base + 6 + n_gfm] = mismatch_p, mismatch_q
+
+
+# The dynamic model's network as pandapower sees it (the cross-checks and the bench).
+
+
+def gfm_source_net(
+    cfg: ScenarioConfig, model: DynamicModel, behind_x_c: bool = True
+) -> tuple[pp.pandapowerNet, list[int]]:
+    """:func:`make_net`'s feeder as the dynamic model's network for pandapower: its slack
+    removed, the GFM sgens at 0, the PCC an ext_grid at ``network.slack_vm_pu`` (grid-connected)
+    and one ext_grid per GFM (their indices returned, to be set per state): with
+    ``behind_x_c`` at an internal bus behind an impedance j X_c (set it to E), else at the
+    GFM's own bus (set it to the bus voltage)."""
+    net = make_net(cfg)
+    net.ext_grid.drop(net.ext_grid.index, inplace=True)
+    net.sgen.loc[model.gfm_dg, ["p_mw", "q_mvar"]] = 0.0
+    if not model.islanded:
+        pp.create_ext_grid(net, model.slack, vm_pu=cfg.network.slack_vm_pu, va_degree=0.0)
+    grids = []
+    for g, i in enumerate(model.gfm_dg):
+        bus = cfg.dgs[i].bus
+        if behind_x_c:
+            inner = pp.create_bus(net, vn_kv=net.bus.vn_kv.iloc[0])
+            pp.create_impedance(net, inner, bus, rft_pu=0.0, xft_pu=model.x_c[g],
+                                sn_mva=net.sn_mva)
+            bus = inner
+        grids.append(pp.create_ext_grid(net, bus))
+    return net, grids
+
+
+def write_gfm_source_row(
+    net: pp.pandapowerNet, model: DynamicModel, p_load: np.ndarray, q_load: np.ndarray,
+    out: GridResult, row: int,
+) -> None:
+    """Row ``row``'s loads (B, n_bus) and GFL injections (from ``out``) into a
+    :func:`gfm_source_net`."""
+    net.load["p_mw"] = p_load[row, net.load.bus.values]
+    net.load["q_mvar"] = q_load[row, net.load.bus.values]
+    net.sgen.loc[model.gfl_dg, "p_mw"] = out.p_dg_mw[row, model.gfl_dg]
+    net.sgen.loc[model.gfl_dg, "q_mvar"] = out.q_dg_mvar[row, model.gfl_dg]

@@ -14,14 +14,19 @@ value is held.
 * ``none``: zero.
 
 The total is spread over the buses in proportion to their forecast base load (P by the P share,
-Q by the Q share), as the paper's single aggregate Delta P_L implies.
+Q by the Q share), as the paper's single aggregate Delta P_L implies: :class:`BusLoads` (one
+compiled call for a batch; its row, :func:`bus_load_row`, runs inside the simulator's per-step
+kernel) and :func:`spread` (numpy).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from rhpc_env.config import ConfigError, LoadConfig, OUConfig
@@ -102,3 +107,51 @@ def spread(
     share_p = base_p / base_p.sum()
     share_q = base_q / base_q.sum()
     return (base_p + total[..., :1] * share_p, base_q + total[..., 1:2] * share_q)
+
+
+@dataclass(frozen=True, eq=False)
+class BusLoads:
+    """The forecast load per bus (n_bus,) and each bus's share of the total fluctuation."""
+
+    base_p: np.ndarray  # MW
+    share_p: np.ndarray
+    base_q: np.ndarray  # MVAr
+    share_q: np.ndarray
+
+    @classmethod
+    def from_base(cls, base_p: np.ndarray, base_q: np.ndarray) -> BusLoads:
+        """Shares in proportion to the base loads."""
+        return cls(base_p, base_p / base_p.sum(), base_q, base_q / base_q.sum())
+
+    @cached_property
+    def packed(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(base_p, share_p, base_q, share_q), as :func:`bus_load_row` takes them."""
+        return self.base_p, self.share_p, self.base_q, self.share_q
+
+    def at(self, path: np.ndarray, step: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bus loads (B, n_bus) P and Q at ``step`` (B,) int of the total paths (B, T + 1, 2),
+        held past their end."""
+        return _bus_loads(path, step, self.packed)
+
+
+@numba.njit(cache=True)
+def bus_load_row(path, step, bb, buses, p_load, q_load):  # pragma: no cover (compiled)
+    """Row bb of the bus loads (B, n_bus): the forecast plus member bb's total fluctuation at
+    ``step`` (an int, held past the path's end) spread by share; ``buses``:
+    :attr:`BusLoads.packed`."""
+    base_p, share_p, base_q, share_q = buses
+    t = min(step, path.shape[1] - 1)
+    for j in range(base_p.shape[0]):
+        p_load[bb, j] = base_p[j] + path[bb, t, 0] * share_p[j]
+        q_load[bb, j] = base_q[j] + path[bb, t, 1] * share_q[j]
+
+
+@numba.njit(cache=True)
+def _bus_loads(path, step, buses):  # pragma: no cover (compiled)
+    """Every row of :func:`bus_load_row`."""
+    b, n_bus = path.shape[0], buses[0].shape[0]
+    p_load = np.empty((b, n_bus))
+    q_load = np.empty((b, n_bus))
+    for bb in range(b):
+        bus_load_row(path, step[bb], bb, buses, p_load, q_load)
+    return p_load, q_load

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -72,23 +73,45 @@ class FeederModel:
     def n_dg(self) -> int:
         return len(self.dg_bus)
 
+    @cached_property
+    def packed(self) -> tuple:
+        """The constants as the compiled solve reads them, built once (numba's dispatch costs
+        per argument): (network, sharing, iteration), with network = (pq_buses, slack_bus,
+        ybus, sn_mva, v_slack, z_ext, v_nl_ext, dg_to_pq), sharing = (islanded, reference,
+        share_p, share_q, share_conj, share_pq_total, inv_droop_sum_mw_per_hz) and iteration =
+        (tol_pu, max_iter)."""
+        network = (self.pq_buses, self.slack_bus, self.ybus, self.sn_mva, self.v_slack,
+                   self.z_ext, self.v_nl_ext, self.dg_to_pq)
+        sharing = (self.islanded, self.reference, self.share_p, self.share_q, self.share_conj,
+                   self.share_pq_total, self.inv_droop_sum_mw_per_hz)
+        return network, sharing, (self.tol_pu, self.max_iter)
+
 
 @dataclass
-class PowerFlowResult:
-    """One power-flow step of B microgrids (every array has a leading batch axis B).
+class GridResult:
+    """The network of B microgrids after a step, from either physics model (every array has a
+    leading batch axis B): the one result type of :mod:`rhpc_env.grid.physics`.
 
     Attributes:
-        vm_pu, va_degree: (B, n_bus) bus voltage magnitude and angle.
-        p_dg_mw, q_dg_mvar: (B, n_dg) actual output of every DG (GFM droop share included).
+        vm_pu, va_degree: (B, n_bus) bus voltage magnitude and angle (dynamic, islanded: in the
+            reference GFM's E frame).
+        p_dg_mw, q_dg_mvar: (B, n_dg) actual output of every DG at its bus (GFM droop share
+            included; dynamic: GFM P_e, Q_e).
         p_pcc_mw, q_pcc_mvar: (B,) import at the PCC (0 when islanded).
         p_load_mw, q_load_mvar: (B, n_bus) load per bus.
-        p_loss_mw, q_loss_mvar: (B,) network losses.
-        mismatch_p_mw, mismatch_q_mvar: (B,) load + losses - sum of DG setpoints (islanded: what
-            the GFMs' droop covers; grid-connected: 0, the PCC covers it).
-        freq_dev_hz: (B,) islanded frequency deviation -m_P / sum(1/m_p); 0 grid-connected.
-        converged: (B,) bool; False rows hold the last iterate and must not be trusted.
-        iterations: fixed-point iterations used by the batch.
+        p_loss_mw, q_loss_mvar: (B,) network losses (supplied minus load).
+        mismatch_p_mw, mismatch_q_mvar: (B,) what the DGs supply beyond their setpoints,
+            sum_i (P_i - P_set,i): islanded the GFMs' droop share (load + losses - setpoints),
+            grid-connected 0 (the PCC covers it; dynamic: once settled).
+        freq_dev_hz: (B,) islanded frequency deviation (quasi-static -m_P / sum(1/m_p); dynamic
+            the GFMs' centre of inertia); 0 grid-connected.
+        converged: (B,) bool; False rows hold the last iterate (dynamic: are frozen at the
+            failing stage) and must not be trusted.
+        iterations: the most fixed-point iterations of one solve.
         v_complex: (B, n_bus) complex voltages, the warm start of the next solve.
+        freq_gfm_hz, e, current_limited: (B, n_gfm) the dynamic model's GFMs: each one's
+            frequency deviation m_p (P_set - P_m), internal voltage E (complex pu) and whether
+            its current cap acted during the step; None under the quasi-static model.
     """
 
     vm_pu: np.ndarray
@@ -107,6 +130,13 @@ class PowerFlowResult:
     q_load_mvar: np.ndarray
     converged: np.ndarray
     iterations: int
+    freq_gfm_hz: np.ndarray | None = None
+    e: np.ndarray | None = None
+    current_limited: np.ndarray | None = None
+
+
+PowerFlowResult = GridResult
+"""The old name of :class:`GridResult` (kept as an import path)."""
 
 
 def build_feeder(cfg: ScenarioConfig) -> FeederModel:
@@ -223,7 +253,7 @@ def solve(
     p_set_mw: np.ndarray,
     q_set_mvar: np.ndarray,
     v_start: np.ndarray | None = None,
-) -> PowerFlowResult:
+) -> GridResult:
     """Solve B power flows from loads (B, n_bus) and DG setpoints (B, n_dg).
 
     ``p_set_mw``/``q_set_mvar`` are the DGs' commanded injections (GFL setpoints already clipped to
@@ -237,12 +267,8 @@ def solve(
     warm = v_start is not None
     v0 = v_start if warm else np.empty((0, model.n_bus), dtype=complex)
     *arrays, converged, iterations = _solve_loop(
-        p_load_mw, q_load_mvar, p_set_mw, q_set_mvar, v0, warm, model.dg_to_pq,
-        model.pq_buses, model.slack_bus, model.reference, model.ybus, model.sn_mva,
-        model.v_slack, model.z_ext, model.v_nl_ext, model.islanded, model.share_conj,
-        model.share_pq_total, model.tol_pu, model.max_iter, model.share_p, model.share_q,
-        model.inv_droop_sum_mw_per_hz)
-    return PowerFlowResult(*arrays, p_load_mw=p_load_mw, q_load_mvar=q_load_mvar,
+        (p_load_mw, q_load_mvar, p_set_mw, q_set_mvar), v0, warm, model.packed)
+    return GridResult(*arrays, p_load_mw=p_load_mw, q_load_mvar=q_load_mvar,
                            converged=converged, iterations=iterations)
 
 
@@ -274,10 +300,13 @@ def _step_below(d_re, d_im, d_p, d_q, islanded, tol) -> bool:  # pragma: no cove
 
 
 @numba.njit(cache=True)
-def _zbus_loop(p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack, ref, ybus,
-               base, v_slack, z_ext, v_nl_ext, islanded, share_conj, share_total, tol,
-               max_iter):  # pragma: no cover (compiled)
-    """The same fixed point, row by row, compiled: each row iterates to its own convergence."""
+def _zbus_loop(inputs, v_start, warm, packed):  # pragma: no cover (compiled)
+    """The same fixed point, row by row, compiled: each row iterates to its own convergence.
+    ``inputs``: (p_load, q_load, p_set, q_set); ``packed``: :attr:`FeederModel.packed`."""
+    p_load, q_load, p_set, q_set = inputs
+    (pq, slack, ybus, base, v_slack, z_ext, v_nl_ext, dg_to_pq), sharing, (tol, max_iter) = packed
+    islanded, ref, _, _, share_conj, share_total, _ = sharing
+    ref = max(ref, 0)  # grid-connected (-1): unused
     batch, n_dg = p_set.shape
     n_pq = len(pq)
     out = np.empty((batch, n_pq + 1), dtype=np.complex128)
@@ -354,23 +383,20 @@ def _zbus_loop(p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack,
 
 
 @numba.njit(cache=True)
-def _solve_loop(p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack, ref, ybus, base,
-                v_slack, z_ext, v_nl_ext, islanded, share_conj, share_total, tol, max_iter,
-                share_p, share_q, inv_droop_sum):  # pragma: no cover (compiled)
+def _solve_loop(inputs, v_start, warm, packed):  # pragma: no cover (compiled)
     """:func:`_zbus_loop` and :func:`_result_arrays` in one call: the result arrays, converged
     and the most iterations of a row."""
-    out, mismatch, converged, iterations = _zbus_loop(
-        p_load, q_load, p_set, q_set, v_start, warm, dg_to_pq, pq, slack, max(ref, 0), ybus,
-        base, v_slack, z_ext, v_nl_ext, islanded, share_conj, share_total, tol, max_iter)
-    arrays = _result_arrays(out, mismatch, p_load, q_load, p_set, q_set, pq, slack, ref,
-                            v_slack, base, islanded, share_p, share_q, inv_droop_sum)
+    out, mismatch, converged, iterations = _zbus_loop(inputs, v_start, warm, packed)
+    arrays = _result_arrays(out, mismatch, inputs, packed)
     return arrays + (converged, iterations.max())
 
 
 @numba.njit(cache=True)
-def _result_arrays(out, mismatch, p_load, q_load, p_set, q_set, pq, slack, ref, v_slack, base,
-                   islanded, share_p, share_q, inv_droop_sum):  # pragma: no cover (compiled)
-    """The fields of a :class:`PowerFlowResult` from the solved ``out`` and mismatch (pu)."""
+def _result_arrays(out, mismatch, inputs, packed):  # pragma: no cover (compiled)
+    """The fields of a :class:`GridResult` from the solved ``out`` and mismatch (pu)."""
+    p_load, q_load, p_set, q_set = inputs
+    (pq, slack, _, base, v_slack, _, _, _), sharing, _ = packed
+    islanded, ref, share_p, share_q, _, _, inv_droop_sum = sharing
     batch, n_bus = p_load.shape
     n_dg = p_set.shape[1]
     v = np.empty((batch, n_bus), dtype=np.complex128)
