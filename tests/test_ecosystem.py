@@ -267,9 +267,9 @@ def test_render_reuses_the_figure_and_keeps_the_frame_shape():
 
 
 def test_benchmark_render_runs_both_ways():
-    from rhpc_env.envs.render import benchmark_render
+    from rhpc_env.lab.bench import bench_render
 
-    out = benchmark_render(short_cfg(steps=8), frames=2)
+    out = bench_render(short_cfg(steps=8), frames=2)
     assert out["update_fps"] > 0 and out["redraw_fps"] > 0 and out["steps"] == 8
     assert out["frame_shape"][2] == 3
 

@@ -337,7 +337,8 @@ def test_sent_is_the_true_value_under_1e12_injections():
         sent = obs["attacker"][sl["sent"]]
         for q in range(core.S):
             i, j = core.slot_recv[0, q], core.slot_send[0, q]
-            if not core._src.fresh[0, i, j] or np.abs(info["attacker"]["phi"][i, j]).max() == 0:
+            fresh = core.env_state.links.fresh[0, i, j]
+            if not fresh or np.abs(info["attacker"]["phi"][i, j]).max() == 0:
                 continue
             options = [history[k - tau][j] for tau in range(min(k, core.params.max_delay) + 1)]
             err = min(np.abs(sent[q] - x.astype(np.float32)).max() for x in options)
@@ -388,8 +389,9 @@ def test_hold_form_freezes_what_the_receiver_gets():
         assert not np.any(info.phi[twin])
     assert moved, "the true values never moved: the test would not see a freeze"
     sl = core.obs_indices("attacker")
+    memory = core.env_state.memory
     np.testing.assert_allclose(obs["attacker"][sl["phi"]][valid] * 0.01,
-                               (core._seen_recv - core._seen_true)[0][valid], atol=1e-6)
+                               (memory.received - memory.sent)[0][valid], atol=1e-6)
     before = core.state.held[0][recv, send].copy()
     push = {"attacker": np.ones(10, np.float32), "defender": np.zeros(3, np.float32)}
     env.step(push)
@@ -553,7 +555,8 @@ def test_powerflow_failure_terminates_without_raising():
     core = env.core
     huge = core.state.load_path.copy()
     huge[:, 3:] = [400.0, 300.0]  # a collapse-sized load step
-    core.state = dataclasses.replace(core.state, load_path=huge)
+    core.env_state = dataclasses.replace(
+        core.env_state, sim=dataclasses.replace(core.state, load_path=huge))
     for _ in range(5):
         obs, rew, term, trunc, info = env.step(
             {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.agents})

@@ -136,7 +136,8 @@ def test_members_reset_one_by_one():
     core = venv.core
     path = core.state.load_path.copy()
     path[1, 3:] = [400.0, 300.0]  # member 1 only (row 1; its twin is row 4)
-    core.state = dataclasses.replace(core.state, load_path=path)
+    core.env_state = dataclasses.replace(
+        core.env_state, sim=dataclasses.replace(core.state, load_path=path))
     terms = []
     for _ in range(6):
         _, rew, term, trunc, info = venv.step(zeros)

@@ -1,8 +1,13 @@
 """Compiled kernels of the env layer: the attacker's injection, the rewards and the observations.
 
-Each kernel computes, over the whole batch in one call, what :class:`rhpc_env.envs.core.RHPCCore`
-specifies (the formulas are in its docstrings and in the ParallelEnv's spec), with numpy's own
-floating-point semantics kept bit for bit: sums use numpy's pairwise summation
+Owns the per-step arithmetic of the core over the whole batch in one call each: what
+:mod:`rhpc_env.envs.core` specifies (the formulas are in its docstrings and in the ParallelEnv's
+spec). Kernels take a few named arrays (the small structs below: :class:`Slots`,
+:class:`Memory`, :class:`Links`, :class:`Plant`, :class:`Clock`, :class:`Costs`) and return new
+arrays; none writes into its inputs. A struct is passed as a plain tuple of its fields
+(``tuple(links)``: numba types a namedtuple argument on its slow path, ~1 us a call) and each
+kernel unpacks it by the field names. Arithmetic keeps numpy's floating-point semantics bit
+for bit: sums use numpy's pairwise summation
 (:func:`np_sum`), maxima and minima propagate NaN as ``np.maximum`` / ``np.minimum`` do, and the
 products by reciprocals are taken in the same order. A numpy step cost ~200 us of per-call
 overhead at B = 1 here; these kernels cost a few microseconds.
@@ -13,8 +18,15 @@ are read only where a kernel says so).
 
 from __future__ import annotations
 
+import functools
+import sys
+from typing import NamedTuple
+
 import numba
 import numpy as np
+from numba.core import event
+
+from rhpc_env.envs.spec import PHI_CAP, TERM_CLIP
 
 _PW_BLOCK = 128
 
@@ -109,22 +121,86 @@ def _clean(v):  # pragma: no cover (compiled)
     return 0.0 if v != v else min(max(v, -1.0), 1.0)
 
 
+class Slots(NamedTuple):
+    """The attacker's slots, (B, S): receiver i, sender j and whether it is a compromised link."""
+
+    recv: np.ndarray
+    send: np.ndarray
+    valid: np.ndarray
+
+
+class Memory(NamedTuple):
+    """What the attacker saw per slot, (B, S, 2): the true value of the last packet delivered
+    on the slot, what the receiver got, and the current injection phi."""
+
+    sent: np.ndarray
+    received: np.ndarray
+    phi: np.ndarray
+
+
+class Links(NamedTuple):
+    """The per-link arrays of the last step (or reset) that observations and info read,
+    (B, N, N) or (B, N, N, 2)."""
+
+    fresh: np.ndarray  # bool: a packet arrived
+    delivered: np.ndarray  # the true value it carried (where fresh)
+    used: np.ndarray  # the value each receiver used
+    residual: np.ndarray
+    weights: np.ndarray  # attention weights
+    chi2: np.ndarray  # bool alarms of each detector, then of any
+    cusum: np.ndarray
+    attention: np.ndarray
+    any: np.ndarray
+    phi: np.ndarray  # the injection applied
+
+
+class Plant(NamedTuple):
+    """The DGs after the step, rows of the sim batch: x, activation (R, N, 2), reference
+    (R, 2), frequency deviation and alive (R,)."""
+
+    x: np.ndarray
+    act: np.ndarray
+    ref: np.ndarray
+    freq_dev: np.ndarray
+    alive: np.ndarray
+
+
+class Clock(NamedTuple):
+    """Each env's step k (B,), 1 / T, and whether injections act at the next step (B,)."""
+
+    k: np.ndarray
+    inv_horizon: float
+    active: np.ndarray
+
+
+class Costs(NamedTuple):
+    """The rewards' scales: 1 / freq_scale_hz, 1 / phi_max^2 and the three penalties."""
+
+    inv_freq_scale: float
+    inv_phi_max2: float
+    lambda_alarm: float
+    energy_cost: float
+    false_alarm_cost: float
+
+
 @numba.njit(cache=True)
-def attacker_injection(action, active, valid, recv, send, form, phi_max, phi_cap, phi,
-                       injection, hold):  # pragma: no cover (compiled)
-    """The learned attacker's injection of this step, in place.
+def attacker_injection(action, active, slots, phi, form, phi_max, rows,
+                       n):  # pragma: no cover (compiled)
+    """The learned attacker's injection of this step: (phi, injection, hold), new arrays.
 
     action (B * S * 2,) raw values (cleaned here: NaN -> 0, clipped to [-1, 1]); active (B,);
-    valid, recv, send (B, S) the slots; form: 0 direct, 1 rate, 2 hold. phi (B, S, 2) the
-    current injection, updated on an active valid slot: phi_max a (direct, hold) or
-    clip(phi + phi_max a, +-phi_cap) (rate); elsewhere 0 (direct, hold) or unchanged (rate).
-    injection (R, N, N, 2) is zeroed and gets phi on the valid slots' links (R >= B: the twins'
-    rows stay 0); hold (R, N, N) is zeroed and, in hold form, set on the active valid slots'
-    links (the injection then moves the receiver's held value, see :func:`rhpc_env.sim.step`).
+    form: 0 direct, 1 rate, 2 hold. phi (B, S, 2) the current injection, updated on an active
+    valid slot: phi_max a (direct, hold) or clip(phi + phi_max a, +-PHI_CAP) (rate); elsewhere
+    0 (direct, hold) or unchanged (rate). injection (rows, N, N, 2) gets phi on the valid
+    slots' links (rows >= B: the twins' rows stay 0); hold (rows, N, N) is set, in hold form,
+    on the active valid slots' links (the injection then moves the receiver's held value, see
+    :func:`rhpc_env.sim.step`).
     """
+    recv, send, valid = slots
+    phi = phi.copy()
     b, s = phi.shape[0], phi.shape[1]
-    injection[:] = 0.0
-    hold[:] = False
+    injection = np.zeros((rows, n, n, 2))
+    hold = np.zeros((rows, n, n), dtype=np.bool_)
     for bb in range(b):
         for k in range(s):
             on = active[bb] and valid[bb, k]
@@ -132,7 +208,7 @@ def attacker_injection(action, active, valid, recv, send, form, phi_max, phi_cap
                 a = _clean(action[(bb * s + k) * 2 + m])
                 if form == 1:
                     if on:
-                        phi[bb, k, m] = min(max(phi[bb, k, m] + phi_max * a, -phi_cap), phi_cap)
+                        phi[bb, k, m] = min(max(phi[bb, k, m] + phi_max * a, -PHI_CAP), PHI_CAP)
                 else:
                     phi[bb, k, m] = phi_max * a if on else 0.0
             if valid[bb, k]:
@@ -140,12 +216,13 @@ def attacker_injection(action, active, valid, recv, send, form, phi_max, phi_cap
                     injection[bb, recv[bb, k], send[bb, k], m] = phi[bb, k, m]
                 if form == 2 and on:
                     hold[bb, recv[bb, k], send[bb, k]] = True
+    return phi, injection, hold
 
 
 @numba.njit(cache=True)
 def defender_sigma(action, sigma_ref, sigma_max, rows):  # pragma: no cover (compiled)
     """Attention sensitivities (rows, C) from defender actions (B * C,) (cleaned here), by
-    :func:`rhpc_env.envs.core.action_to_sigma` (sigma_ref (C,): the reference per value); row
+    :func:`rhpc_env.envs.spec.action_to_sigma` (sigma_ref (C,): the reference per value); row
     r >= B repeats row r - B (the twins get their env's sigma)."""
     c = sigma_ref.shape[0]
     b = action.shape[0] // c
@@ -160,31 +237,35 @@ def defender_sigma(action, sigma_ref, sigma_max, rows):  # pragma: no cover (com
 
 
 @numba.njit(cache=True)
-def update_seen(fresh, delivered, used, recv, send, seen_true, seen_recv):  # pragma: no cover
-    """On slots whose link delivered a packet this step, in place: seen_true = the true value
-    it carried, seen_recv = the value used (received). fresh (B, N, N); delivered, used
-    (B, N, N, 2); recv, send (B, S); seen_* (B, S, 2)."""
-    for bb in range(seen_true.shape[0]):
-        for k in range(seen_true.shape[1]):
+def update_seen(links, slots, sent, received):  # pragma: no cover (compiled)
+    """(sent, received) (B, S, 2), new: on slots whose link delivered a packet this step, the
+    true value it carried and the value used (received); elsewhere the old ones."""
+    recv, send, _ = slots
+    fresh, delivered, used, _, _, _, _, _, _, _ = links
+    sent, received = sent.copy(), received.copy()
+    for bb in range(sent.shape[0]):
+        for k in range(sent.shape[1]):
             i, j = recv[bb, k], send[bb, k]
             if fresh[bb, i, j]:
                 for m in range(2):
-                    seen_true[bb, k, m] = delivered[bb, i, j, m]
-                    seen_recv[bb, k, m] = used[bb, i, j, m]
+                    sent[bb, k, m] = delivered[bb, i, j, m]
+                    received[bb, k, m] = used[bb, i, j, m]
+    return sent, received
 
 
 @numba.njit(cache=True)
-def rewards(x, act, ref, freq_dev, alive, compromised, alarms, attack_on, learns, phi,
-            n_valid, inv_freq_scale, inv_phi_max2, term_clip, lambda_alarm, energy_cost,
-            false_alarm_cost):  # pragma: no cover (compiled)
-    """Reward terms (7, B) and rewards (2, B) of the step just taken (see ``RHPCCore._rewards``).
+def rewards(plant, compromised, alarms, attack_on, learns, phi, n_valid,
+            costs):  # pragma: no cover (compiled)
+    """Reward terms (7, B) and rewards (2, B) of the step just taken (see ``core.rewards``).
 
     Rows of the terms: band, tracking, freq, false_alarms, damage, own_alarms, energy (the last
-    three 0 unless ``learns``, the attacker learning, when rows B..2B-1 of x are the twins);
-    rewards: defender, attacker. x, act (R, N, 2); ref (R, 2); freq_dev, alive (R,);
-    compromised, alarms (B, N, N); attack_on (B,) the attack acts this step; phi (B, S, 2) the
-    learned attacker's injection; n_valid (B,) its valid slot counts.
+    three 0 unless ``learns``, the attacker learning, when rows B..2B-1 of the plant are the
+    twins); rewards: defender, attacker. compromised, alarms (B, N, N); attack_on (B,) the
+    attack acts this step; phi (B, S, 2) the learned attacker's injection; n_valid (B,) its
+    valid slot counts.
     """
+    x, act, ref, freq_dev, alive = plant
+    inv_freq_scale, inv_phi_max2, lambda_alarm, energy_cost, false_alarm_cost = costs
     b, n = alarms.shape[0], x.shape[1]
     terms = np.zeros((7, b))
     out = np.zeros((2, b))
@@ -223,10 +304,10 @@ def rewards(x, act, ref, freq_dev, alive, compromised, alarms, attack_on, learns
             parts[4] = np_sum(energy) * inv_phi_max2 / n_valid[bb]
         for p in range(5):
             v = parts[p]
-            parts[p] = term_clip if v != v else min(max(v, 0.0), term_clip)
+            parts[p] = TERM_CLIP if v != v else min(max(v, 0.0), TERM_CLIP)
         if not alive[bb]:  # a failed power flow: the worst value of every physical term
             for p in range(4 if learns else 3):
-                parts[p] = term_clip
+                parts[p] = TERM_CLIP
         false_alarms, own = 0, 0
         for i in range(n):
             for j in range(n):
@@ -245,18 +326,18 @@ def rewards(x, act, ref, freq_dev, alive, compromised, alarms, attack_on, learns
 
 
 @numba.njit(cache=True)
-def _link_features(buf, at, bb, i, j, fresh, residual, inv_std, g, weights, alarm_chi2,
-                   alarm_cusum, alarm_attention):  # pragma: no cover (compiled)
-    """The LINK_FIELDS of link (i, j) of env bb into buf[at: at + 7]."""
+def _link_features(buf, at, bb, i, j, links, inv_std, g):  # pragma: no cover (compiled)
+    """The LINK_FIELDS of link (i, j) of env bb into buf[at: at + 7] (g: the CUSUM statistics)."""
+    fresh, _, _, residual, weights, chi2, cusum, attention, _, _ = links
     buf[at] = 1.0 if fresh[bb, i, j] else 0.0
     z0 = residual[bb, i, j, 0] * inv_std[0]
     z1 = residual[bb, i, j, 1] * inv_std[1]
     buf[at + 1] = z0 * z0 + z1 * z1
     buf[at + 2] = g[bb, i, j]
     buf[at + 3] = weights[bb, i, j]
-    buf[at + 4] = 1.0 if alarm_chi2[bb, i, j] else 0.0
-    buf[at + 5] = 1.0 if alarm_cusum[bb, i, j] else 0.0
-    buf[at + 6] = 1.0 if alarm_attention[bb, i, j] else 0.0
+    buf[at + 4] = 1.0 if chi2[bb, i, j] else 0.0
+    buf[at + 5] = 1.0 if cusum[bb, i, j] else 0.0
+    buf[at + 6] = 1.0 if attention[bb, i, j] else 0.0
 
 
 @numba.njit(cache=True)
@@ -268,21 +349,23 @@ def _bounded(buf, low, high, out, bb):  # pragma: no cover (compiled)
 
 
 @numba.njit(cache=True)
-def _time_features(buf, at, k, inv_horizon, active):  # pragma: no cover (compiled)
-    """k / T and the injection-active flag into buf[at], buf[at + 1]."""
-    buf[at] = k * inv_horizon
-    buf[at + 1] = 1.0 if active else 0.0
+def _time_features(buf, at, clock, bb):  # pragma: no cover (compiled)
+    """k / T and the injection-active flag of env bb into buf[at], buf[at + 1]."""
+    k, inv_horizon, active = clock
+    buf[at] = k[bb] * inv_horizon
+    buf[at + 1] = 1.0 if active[bb] else 0.0
 
 
 @numba.njit(cache=True)
-def observe_attacker(seen_true, seen_recv, phi, inv_phi_max, recv, send, valid, fresh, residual,
-                     inv_std, g, weights, alarm_chi2, alarm_cusum, alarm_attention, k,
-                     inv_horizon, active, global_at, full, x, act, ref, low,
-                     high):  # pragma: no cover (compiled)
+def observe_attacker(memory, inv_phi_max, slots, links, g, inv_std, clock, plant, global_at,
+                     full, low, high):  # pragma: no cover (compiled)
     """(B, dim) float32 attacker observations: per slot sent, received, phi / phi_max, the
     LINK_FIELDS, valid; time and active at ``global_at``; with ``full`` knowledge x and the
     activation of every DG, then the reference. Clipped to [low, high], NaN -> 0."""
-    b, s, n = seen_true.shape[0], seen_true.shape[1], x.shape[1]
+    sent, received, phi = memory
+    recv, send, valid = slots
+    x, act, ref, _, _ = plant
+    b, s, n = sent.shape[0], sent.shape[1], x.shape[1]
     dim = low.shape[0]
     out = np.empty((b, dim), dtype=np.float32)
     buf = np.empty(dim)
@@ -290,13 +373,12 @@ def observe_attacker(seen_true, seen_recv, phi, inv_phi_max, recv, send, valid, 
         for q in range(s):
             at = 14 * q
             for m in range(2):
-                buf[at + m] = seen_true[bb, q, m]
-                buf[at + 2 + m] = seen_recv[bb, q, m]
+                buf[at + m] = sent[bb, q, m]
+                buf[at + 2 + m] = received[bb, q, m]
                 buf[at + 4 + m] = phi[bb, q, m] * inv_phi_max
-            _link_features(buf, at + 6, bb, recv[bb, q], send[bb, q], fresh, residual, inv_std,
-                           g, weights, alarm_chi2, alarm_cusum, alarm_attention)
+            _link_features(buf, at + 6, bb, recv[bb, q], send[bb, q], links, inv_std, g)
             buf[at + 13] = 1.0 if valid[bb, q] else 0.0
-        _time_features(buf, global_at, k[bb], inv_horizon, active[bb])
+        _time_features(buf, global_at, clock, bb)
         if full:
             at = global_at + 2
             for i in range(n):
@@ -310,14 +392,14 @@ def observe_attacker(seen_true, seen_recv, phi, inv_phi_max, recv, send, valid, 
 
 
 @numba.njit(cache=True)
-def observe_defender(x, act, ref, freq_dev, inv_freq_scale, used, adj, link_recv, link_send,
-                     fresh, residual, inv_std, g, weights, alarm_chi2, alarm_cusum,
-                     alarm_attention, k, inv_horizon, active, low,
-                     high):  # pragma: no cover (compiled)
+def observe_defender(plant, inv_freq_scale, adj, link_recv, link_send, links, g, inv_std, clock,
+                     low, high):  # pragma: no cover (compiled)
     """(B, dim) float32 defender observations: per DG x, the spread max - min over x_i and the
     values it used for its neighbours, the activation; the reference and freq_dev /
     freq_scale; the LINK_FIELDS of every link; time and active. Clipped, NaN -> 0."""
-    b, n, e = x.shape[0], x.shape[1], link_recv.shape[0]
+    x, act, ref, freq_dev, _ = plant
+    used = links[2]
+    b, n, e = clock[0].shape[0], x.shape[1], link_recv.shape[0]
     dim = low.shape[0]
     out = np.empty((b, dim), dtype=np.float32)
     buf = np.empty(dim)
@@ -339,9 +421,38 @@ def observe_defender(x, act, ref, freq_dev, inv_freq_scale, used, adj, link_recv
             buf[at_global + m] = ref[bb, m]
         buf[at_global + 2] = freq_dev[bb] * inv_freq_scale
         for q in range(e):
-            _link_features(buf, at_link + 7 * q, bb, link_recv[q], link_send[q], fresh,
-                           residual, inv_std, g, weights, alarm_chi2, alarm_cusum,
-                           alarm_attention)
-        _time_features(buf, at_time, k[bb], inv_horizon, active[bb])
+            _link_features(buf, at_link + 7 * q, bb, link_recv[q], link_send[q], links, inv_std,
+                           g)
+        _time_features(buf, at_time, clock, bb)
         _bounded(buf, low, high, out, bb)
     return out
+
+
+COMPILE_NOTICE = ("rhpc_env: numba is compiling the simulator's kernels (the first run after an "
+                  "install or a change of the code: about a minute; cached for later runs)")
+"""The line :func:`announce_compilation` prints (to stderr) when the kernels compile."""
+
+
+class _CompileNotice(event.Listener):
+    """Prints :data:`COMPILE_NOTICE` once, when numba starts compiling a function of rhpc_env:
+    numba raises "numba:compile" only for a real compilation, never for a load from its cache."""
+
+    def __init__(self) -> None:
+        self.said = False
+
+    def on_start(self, ev: event.Event) -> None:
+        module = getattr(ev.data["dispatcher"].py_func, "__module__", "") or ""
+        if not self.said and module.startswith("rhpc_env"):
+            self.said = True
+            print(COMPILE_NOTICE, file=sys.stderr, flush=True)
+
+    def on_end(self, ev: event.Event) -> None:
+        """Nothing to say at the end."""
+
+
+@functools.cache
+def announce_compilation() -> None:
+    """From now on, say once on stderr when numba compiles a kernel of rhpc_env (a cold cache:
+    the first env after an install, or after an edit of a kernel's module); silent when every
+    kernel loads from numba's cache. Called by every env's constructor; once per process."""
+    event.register("numba:compile", _CompileNotice())

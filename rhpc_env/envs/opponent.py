@@ -23,7 +23,8 @@ import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.envs.core import EnvOptions, RHPCCore, flat_action
+from rhpc_env.envs.core import RHPCCore, flat_action
+from rhpc_env.envs.options import EnvOptions
 
 Policy = Callable[[np.ndarray], np.ndarray]
 OTHER = {"attacker": "defender", "defender": "attacker"}

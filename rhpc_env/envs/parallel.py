@@ -1,4 +1,8 @@
-"""PettingZoo ``ParallelEnv`` of the microgrid's attacker and defender (B = 1 of the core)."""
+"""PettingZoo ``ParallelEnv`` of the microgrid's attacker and defender (B = 1 of the core).
+
+Owns the two-agent front end and, in :class:`RHPCParallelEnv`'s docstring, the spec of every
+env of the package (spaces, rewards, start, end, info, arguments, versions).
+"""
 
 from __future__ import annotations
 
@@ -13,7 +17,9 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.envs.core import ROLES, EnvOptions, RHPCCore, check_info_mode
+from rhpc_env.envs.core import RHPCCore
+from rhpc_env.envs.options import EnvOptions, check_info_mode
+from rhpc_env.envs.spec import ROLES
 
 
 class RHPCParallelEnv(ParallelEnv):
@@ -78,7 +84,7 @@ class RHPCParallelEnv(ParallelEnv):
     sigma_s = sigma_ref,s (1 + a_s) for a_s <= 0 and sigma_ref,s + a_s (sigma_max - sigma_ref,s)
     for a_s > 0, a continuous piecewise-linear map of [-1, 1] onto [0, sigma_max] with a = 0
     giving the scenario's sigma_ref exactly (the reference defender's action is all zeros;
-    :func:`rhpc_env.envs.core.sigma_to_action` inverts the map).
+    :func:`rhpc_env.envs.spec.sigma_to_action` inverts the map).
 
     ## Observation spaces (Box, float32, bounds per feature; fixed at construction)
 
@@ -88,52 +94,67 @@ class RHPCParallelEnv(ParallelEnv):
     (fresh = 0, statistics 0, uniform attention weights). Observations are item-major: the
     features of slot / link / node 0, then of item 1, ... (P at the even, Q at the odd index of
     a pair). ``env.core.obs_indices(agent)[name]`` gives the indices of a feature, e.g. (S, 2)
-    for the attacker's ``phi``; ``rhpc_env.envs.core.spec_table(env.core, agent)`` prints the
-    layout of a constructed env. r is the residual received - predicted of the receiver's
+    for the attacker's ``phi``; ``rhpc_env.envs.spec.spec_table(env.core, agent)`` prints the
+    layout of a constructed env. The tables are generated from the layouts' data
+    (:func:`rhpc_env.envs.spec.markdown_table`; a test keeps them equal); a..b in an index is
+    the indices a to b. r is the residual received - predicted of the receiver's
     predictor, std = ``detectors.residual_std``.
 
     **attacker**: 14 S + 2 values (72 by default); with knowledge = "full" 14 S + 4 N + 4 (94).
 
-    | index            | name            | range    | meaning                                     |
-    |------------------|-----------------|----------|---------------------------------------------|
-    | 14 s + 0, 1      | sent            | +-1e6    | true value x_j(k - tau) of the last packet  |
-    |                  |                 |          | delivered on slot s (P, Q), before phi      |
-    | 14 s + 2, 3      | received        | +-1e6    | what the receiver got on slot s (sent + phi) |
-    | 14 s + 4, 5      | phi             | +-1e6    | current injection phi / phi_max (P, Q); in  |
-    |                  |                 |          | hold form received - sent, over phi_max     |
-    | 14 s + 6         | fresh           | {0, 1}   | a packet was delivered on slot s this step  |
-    | 14 s + 7         | chi2            | [0, 1e6] | chi-square statistic sum_m (r_m / std_m)^2  |
-    | 14 s + 8         | cusum           | [0, 1e6] | CUSUM statistic g of the link               |
-    | 14 s + 9         | weight          | [0, 1]   | attention weight a_ij of the link           |
-    | 14 s + 10        | alarm_chi2      | {0, 1}   | chi-square alarm this step                  |
-    | 14 s + 11        | alarm_cusum     | {0, 1}   | CUSUM alarm this step                       |
-    | 14 s + 12        | alarm_attention | {0, 1}   | attention-weight alarm this step            |
-    | 14 s + 13        | valid           | {0, 1}   | slot s is a compromised link                |
-    | 14 S             | time            | [0, 1]   | k / T                                       |
-    | 14 S + 1         | active          | {0, 1}   | the next action acts (k dt >= fdi.start_s)  |
-    | 14 S + 2 + 4 i   | x (full)        | +-1e6    | DG i's x_i (P, Q), two values               |
-    | 14 S + 4 + 4 i   | activation      | {0, 1}   | (full) DG i's activation flags (P, Q)       |
-    | 14 S + 4 N + 2   | ref (full)      | +-1e6    | SCADA reference Delta x^ref (P, Q)          |
+    | index                 | name            | range    | meaning                                 |
+    |-----------------------|-----------------|----------|-----------------------------------------|
+    | 14 s + 0..1           | sent            | +-1e6    | true value x_j(k - tau) of the last     |
+    |                       |                 |          | packet delivered on slot s (P, Q),      |
+    |                       |                 |          | before phi                              |
+    | 14 s + 2..3           | received        | +-1e6    | what the receiver got on slot s (sent + |
+    |                       |                 |          | phi)                                    |
+    | 14 s + 4..5           | phi             | +-1e6    | current injection phi / phi_max (P, Q); |
+    |                       |                 |          | in hold form received - sent, over      |
+    |                       |                 |          | phi_max                                 |
+    | 14 s + 6              | fresh           | {0, 1}   | a packet arrived on the link this step  |
+    | 14 s + 7              | chi2            | [0, 1e6] | chi-square statistic sum_m (r_m /       |
+    |                       |                 |          | std_m)^2 of the link                    |
+    | 14 s + 8              | cusum           | [0, 1e6] | CUSUM statistic g of the link           |
+    | 14 s + 9              | weight          | [0, 1]   | attention weight a_ij of the link       |
+    | 14 s + 10             | alarm_chi2      | {0, 1}   | chi-square alarm on the link this step  |
+    | 14 s + 11             | alarm_cusum     | {0, 1}   | CUSUM alarm on the link this step       |
+    | 14 s + 12             | alarm_attention | {0, 1}   | attention-weight alarm on the link this |
+    |                       |                 |          | step                                    |
+    | 14 s + 13             | valid           | {0, 1}   | slot s is a compromised link            |
+    | 14 S + 0              | time            | [0, 1]   | k / T                                   |
+    | 14 S + 1              | active          | {0, 1}   | injections act at the next step (k dt   |
+    |                       |                 |          | >= fdi.start_s)                         |
+    | 14 S + 2 + 4 i + 0..1 | x               | +-1e6    | (full) DG i's standardized increment    |
+    |                       |                 |          | x_i (P, Q)                              |
+    | 14 S + 2 + 4 i + 2..3 | activation      | {0, 1}   | (full) DG i's activation flags a^ac_i   |
+    |                       |                 |          | (P, Q)                                  |
+    | 14 S + 4 N + 2 + 0..1 | ref             | +-1e6    | (full) SCADA reference Delta x^ref      |
+    |                       |                 |          | (P, Q)                                  |
 
     **defender**: 6 N + 7 E + 5 values (161 by default); link l is the l-th True entry of the
     adjacency adj[i, j] (receiver i, sender j) in row-major order (``core.link_labels()``):
 
-    | index            | name            | range    | meaning                                     |
-    |------------------|-----------------|----------|---------------------------------------------|
-    | 6 i + 0, 1       | x               | +-1e6    | DG i's x_i (P, Q)                           |
-    | 6 i + 2, 3       | spread          | [0, 1e6] | max - min over x_i and the values DG i used |
-    |                  |                 |          | for its neighbours this step (P, Q)         |
-    | 6 i + 4, 5       | activation      | {0, 1}   | a^ac_i (P, Q); 0 = the GFL is saturated     |
-    | 6 N, 6 N + 1     | ref             | +-1e6    | SCADA reference Delta x^ref (P, Q)          |
-    | 6 N + 2          | freq            | +-1e6    | frequency deviation / freq_scale_hz         |
-    | 6 N + 3 + 7 l    | fresh           | {0, 1}   | a packet arrived on link l this step        |
-    | ... + 1          | chi2            | [0, 1e6] | chi-square statistic of link l              |
-    | ... + 2          | cusum           | [0, 1e6] | CUSUM statistic of link l                   |
-    | ... + 3          | weight          | [0, 1]   | attention weight a_ij of link l             |
-    | ... + 4, 5, 6    | alarm_chi2,     | {0, 1}   | chi-square, CUSUM and attention alarms on   |
-    |                  | _cusum, _attn.  |          | link l this step                            |
-    | 6 N + 7 E + 3    | time            | [0, 1]   | k / T                                       |
-    | 6 N + 7 E + 4    | active          | {0, 1}   | injections can act from the next step       |
+    | index             | name            | range    | meaning                                     |
+    |-------------------|-----------------|----------|---------------------------------------------|
+    | 6 i + 0..1        | x               | +-1e6    | DG i's standardized increment x_i (P, Q)    |
+    | 6 i + 2..3        | spread          | [0, 1e6] | max - min over x_i and the values DG i used |
+    |                   |                 |          | for its neighbours this step (P, Q)         |
+    | 6 i + 4..5        | activation      | {0, 1}   | a^ac_i (P, Q); 0 = the GFL is saturated     |
+    | 6 N + 0..1        | ref             | +-1e6    | SCADA reference Delta x^ref (P, Q)          |
+    | 6 N + 2           | freq            | +-1e6    | frequency deviation / freq_scale_hz         |
+    | 6 N + 3 + 7 l + 0 | fresh           | {0, 1}   | a packet arrived on the link this step      |
+    | 6 N + 3 + 7 l + 1 | chi2            | [0, 1e6] | chi-square statistic sum_m (r_m / std_m)^2  |
+    |                   |                 |          | of the link                                 |
+    | 6 N + 3 + 7 l + 2 | cusum           | [0, 1e6] | CUSUM statistic g of the link               |
+    | 6 N + 3 + 7 l + 3 | weight          | [0, 1]   | attention weight a_ij of the link           |
+    | 6 N + 3 + 7 l + 4 | alarm_chi2      | {0, 1}   | chi-square alarm on the link this step      |
+    | 6 N + 3 + 7 l + 5 | alarm_cusum     | {0, 1}   | CUSUM alarm on the link this step           |
+    | 6 N + 3 + 7 l + 6 | alarm_attention | {0, 1}   | attention-weight alarm on the link this     |
+    |                   |                 |          | step                                        |
+    | 6 N + 7 E + 3 + 0 | time            | [0, 1]   | k / T                                       |
+    | 6 N + 7 E + 3 + 1 | active          | {0, 1}   | injections act at the next step (k dt >=    |
+    |                   |                 |          | fdi.start_s)                                |
 
     ## Rewards (per step, float, always finite)
 
@@ -208,7 +229,7 @@ class RHPCParallelEnv(ParallelEnv):
     a ValueError. A learning attacker needs a step that its injections act on: ``max_cycles``
     (or ``episode_steps``) must exceed ``fdi.start_s`` / dt (200 steps in the packaged scenarios),
     else the constructor raises :class:`rhpc_env.errors.ConfigError`. Keyword options
-    (:class:`rhpc_env.envs.core.EnvOptions`), each checked at construction: a value of another
+    (:class:`rhpc_env.envs.options.EnvOptions`), each checked at construction: a value of another
     type is a ``TypeError``, one out of its range a ``ValueError`` (``ConfigError`` for the
     scenario-dependent ones), naming the option and what it allows. "int" means an ``int`` or a
     numpy integer (a bool or a float is refused, even 300.0), "float" any real number but a

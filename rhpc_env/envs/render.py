@@ -1,5 +1,7 @@
 """Rendering of an episode so far as a matplotlib figure (``render_mode`` "rgb_array" / "human").
 
+Owns the figure of the front ends' ``render()``: what is drawn and how a frame is updated.
+
 Four panels over time t (s): the standardized increments x_i (P solid, Q dashed), the DG outputs
 (P in MW solid, Q in MVAr dashed), the attention weight of every link (compromised links in
 red, thicker) and an alarm raster (one row per link, a mark at every step with an alarm of any
@@ -16,13 +18,13 @@ Speed. The figure, its axes, lines, legend, labels and layout are made once per 
 (:class:`EpisodeFigure`); a frame only sets the artists' data and limits and draws the canvas,
 which keeps a frame of a full 1000-step episode above the envs' ``render_fps`` (10). A full
 redraw (:func:`draw_episode` on a cleared figure, the former renderer) spends most of its time
-re-creating the axes and in ``tight_layout``. :func:`benchmark_render` times both on the same
-episode (``python -m rhpc_env.envs.render``).
+re-creating the axes and in ``tight_layout``. ``python -m rhpc_env.lab.bench render``
+(:func:`rhpc_env.lab.bench.bench_render`) times both on the same episode. matplotlib is
+imported only inside the functions that draw, so importing this module costs nothing.
 """
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
@@ -323,73 +325,4 @@ def draw_episode(
     fig.tight_layout()
 
 
-def benchmark_render(
-    config: Any = "islanded", steps: int | None = None, frames: int = 20, seed: int = 0,
-    predictor: str = "hold",
-) -> dict[str, Any]:
-    """Frames per second of the renderer (artists reused) and of a full redraw, side by side.
-
-    Runs one episode of ``steps`` steps (default the scenario's, 1000) of the two-agent env
-    (zero actions: the reference defender, no injection), then renders ``frames`` frames of the
-    episode so far at evenly spaced steps (the last at the full episode) both ways on the same
-    histories: "update" = :meth:`EpisodeRenderer.render` (one figure, artists updated), "redraw"
-    = clear the figure, :func:`draw_episode`, draw the canvas (the former renderer). Returns
-    ``{"update_fps", "redraw_fps", "speedup", "update_fps_full", "redraw_fps_full",
-    "frame_shape", "frames", "steps"}`` (the ``*_full`` rates at the full episode only).
-    """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    from rhpc_env.envs.parallel import RHPCParallelEnv
-
-    env = RHPCParallelEnv(config, render_mode="rgb_array", predictor=predictor, info="minimal",
-                          **({} if steps is None else {"episode_steps": int(steps)}))
-    env.reset(seed=seed)
-    zeros = {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.possible_agents}
-    while env.agents:
-        env.step(zeros)
-    renderer = env._renderer
-    history = list(renderer.history)
-    points = np.unique(np.linspace(1, len(history), max(1, int(frames))).astype(int))
-    names, labels, start_s = list(env.core.names), env.core.link_labels(), env.core.start_s
-
-    fig = Figure(figsize=FIGSIZE, dpi=DPI)
-    canvas = FigureCanvasAgg(fig)
-
-    def redraw(hist: list[dict[str, Any]]) -> np.ndarray:
-        fig.clear()
-        draw_episode(fig, hist, names, labels, start_s)
-        canvas.draw()
-        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
-
-    def update(hist: list[dict[str, Any]]) -> np.ndarray:
-        renderer.history = hist
-        return renderer.render()
-
-    out: dict[str, Any] = {"frames": len(points), "steps": len(history) - 1}
-    for name, draw in (("update", update), ("redraw", redraw)):
-        draw(history[:1])  # warm-up: figure creation and font caches are not per frame
-        elapsed, last = [], None
-        for n in points:
-            t0 = time.perf_counter()
-            last = draw(history[:n])
-            elapsed.append(time.perf_counter() - t0)
-        out[f"{name}_fps"] = len(points) / sum(elapsed)
-        out[f"{name}_fps_full"] = 1.0 / elapsed[-1]
-        out[f"{name}_shape"] = last.shape
-    out["speedup"] = out["update_fps"] / out["redraw_fps"]
-    out["frame_shape"] = out.pop("update_shape")
-    out.pop("redraw_shape")
-    env.close()
-    return out
-
-
-__all__ = ["EpisodeFigure", "EpisodeRenderer", "benchmark_render", "draw_episode"]
-
-
-if __name__ == "__main__":  # pragma: no cover - a manual benchmark
-    result = benchmark_render()
-    print(f"render over {result['frames']} frames of a {result['steps']}-step episode "
-          f"(frame {result['frame_shape']}): update {result['update_fps']:.1f} fps "
-          f"(full episode {result['update_fps_full']:.1f}), redraw {result['redraw_fps']:.1f} "
-          f"fps (full episode {result['redraw_fps_full']:.1f}), x{result['speedup']:.1f}")
+__all__ = ["ALARM_MARK", "DPI", "FIGSIZE", "EpisodeFigure", "EpisodeRenderer", "draw_episode"]

@@ -34,7 +34,8 @@ import gymnasium as gym
 import numpy as np
 
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.envs.core import EnvOptions, RHPCCore, check_info_mode
+from rhpc_env.envs.core import RHPCCore
+from rhpc_env.envs.options import EnvOptions, check_info_mode
 from rhpc_env.envs.registration import EpisodeLimitSpec
 
 

@@ -40,14 +40,13 @@ from gymnasium.vector.utils import batch_space
 from stable_baselines3.common.vec_env import VecEnv
 
 from rhpc_env.config import ScenarioConfig
-from rhpc_env.envs.core import (
+from rhpc_env.config.fields import Int
+from rhpc_env.envs.core import RHPCCore
+from rhpc_env.envs.options import (
     INFO_MODES,
     RESET_OPTIONS,
     EnvOptions,
-    RHPCCore,
-    Rule,
     check_info_mode,
-    check_option,
     reset_options,
 )
 from rhpc_env.envs.registration import EpisodeLimitSpec
@@ -80,8 +79,7 @@ def time_limit(max_episode_steps: Any, horizon: int) -> int:
     """The step at which a vector env truncates: ``max_episode_steps``, an integer in [1,
     ``horizon``] (the episode's ``episode_steps``), or None for ``horizon``; a larger value is a
     ValueError (the episode's random draws end at its horizon; pass ``episode_steps``)."""
-    limit = check_option("max_episode_steps", max_episode_steps,
-                         Rule("int", 1, horizon, optional=True))
+    limit = Int(1, horizon, optional=True).check("max_episode_steps", max_episode_steps)
     return horizon if limit is None else limit
 
 
