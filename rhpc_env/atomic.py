@@ -1,5 +1,8 @@
 """Atomic file writes: a temporary file in the target's folder, then ``os.replace``.
 
+The package's one atomic writer: the training library (:mod:`rhpc_env.lab.training.writes`)
+wraps it only to turn an OSError into a ``WriteError`` naming the file.
+
 An interrupted run (a crash, a kill) leaves either the old file or the new one, never a torn
 one, and at most a hidden temporary file (``.<name>.<8 random characters>[suffix]``) behind, which
 :func:`remove_stale_temporaries` clears when a run resumes in that folder.

@@ -47,3 +47,32 @@ def test_remove_stale_temporaries_recursive_reaches_subfolders(tmp_path):
     assert [p.name for p in remove_stale_temporaries(tmp_path, recursive=True)] == [
         os.path.basename(tmp)]
     assert [p.name for p in sub.iterdir()] == ["ckpt_000000256.zip"]
+
+
+def test_the_training_writers_are_the_one_atomic_writer_naming_the_file(tmp_path, monkeypatch):
+    """rhpc_env.lab.training.writes wraps rhpc_env.atomic (no copy of its own): the same
+    temporary-then-replace, an OSError a WriteError naming the file."""
+    import errno
+
+    from rhpc_env import atomic
+    from rhpc_env.lab.training import WriteError, atomic_write_bytes, atomic_write_json
+
+    atomic_write_json(tmp_path / "a.json", {"a": 1})
+    assert (tmp_path / "a.json").read_text() == '{\n  "a": 1\n}\n'
+    calls = []
+    real = atomic.atomic_save
+
+    def spy(path, save, suffix=""):
+        calls.append(path)
+        return real(path, save, suffix)
+
+    monkeypatch.setattr(atomic, "atomic_save", spy)
+    atomic_write_bytes(tmp_path / "b.bin", b"x")
+    assert calls == [tmp_path / "b.bin"]
+
+    def full(path, save, suffix=""):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(atomic, "atomic_save", full)
+    with pytest.raises(WriteError, match=f"cannot write {tmp_path / 'c.json'}: No space left"):
+        atomic_write_json(tmp_path / "c.json", {})

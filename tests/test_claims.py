@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rhpc_env import sim
-from rhpc_env.lab import studies
+from rhpc_env.lab import studies, trajectories
 
 SEEDS = [0, 1, 2]
 PHYSICS = ["dynamic", "quasi_static"]
@@ -140,7 +140,7 @@ def test_shipped_lstm_beats_hold_on_held_out_runs():
 
     cfg = load_config("islanded")
     cfg = dataclasses.replace(cfg, load=dataclasses.replace(cfg.load, profile="ramp+ou"))
-    truth = sim.attack_free_trajectories(cfg, [9001, 9002, 9003], 600)  # (R, T + 1, N, 2)
+    truth = trajectories.attack_free_trajectories(cfg, [9001, 9002, 9003], 600)  # (R, T + 1, N, 2)
     streams = truth.transpose(0, 2, 1, 3).reshape(-1, truth.shape[1], 2)  # (R N, T + 1, 2)
     rng = np.random.default_rng(77)
     lost = rng.random(streams.shape[:2]) < 0.1

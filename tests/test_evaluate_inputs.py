@@ -6,6 +6,7 @@ training scripts' own helpers; the cells run one seed of short episodes.
 """
 
 import json
+import runpy
 import shutil
 from pathlib import Path
 
@@ -14,19 +15,15 @@ import pytest
 import torch
 
 from rhpc_env.lab.evaluation import options_path
-from rhpc_env.lab.training import load_script
+from rhpc_env.lab.training import matrix
 
 ROOT = Path(__file__).resolve().parent.parent
 ATTACK_STEPS = "205"  # the attack starts at t = 2 s, step 200: five attacked steps
 BASE = ["--seeds", "1", "--modes", '["islanded"]', "--defenders", '["rhpc"]']
 
 
-def script(name):
-    """``train/<name>.py`` as the module the scripts themselves load (``training.load_script``)."""
-    return load_script(ROOT / "train" / f"{name}.py")
-
-
-evaluate = script("evaluate")
+evaluate_main = runpy.run_path(str(ROOT / "train" / "evaluate.py"))["main"]
+"""The command line ``train/evaluate.py``, run in-process."""
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -74,7 +71,7 @@ def copy_model(model: Path, folder: Path, leave_out: str | None = None) -> Path:
 def refused(argv, capsys) -> str:
     """The one-line error of a command line refused with status 2 before any cell ran."""
     with pytest.raises(SystemExit) as exc:
-        evaluate.main([str(a) for a in argv])
+        evaluate_main([str(a) for a in argv])
     assert exc.value.code == 2
     out, err = capsys.readouterr()
     assert "reward" not in out, "a cell ran before the refusal"
@@ -164,19 +161,19 @@ def test_finished_cells_survive_a_failing_cell_and_a_rerun_keeps_them(tmp_path, 
     argv = [*BASE, "--episode-steps", "250", "--attackers", '["none", "bias", "ramp"]',
             "--out", str(out)]
     calls = []
-    monkeypatch.setattr(evaluate, "evaluate", fake_evaluate(calls, fail_at=2))
+    monkeypatch.setattr(matrix, "evaluate", fake_evaluate(calls, fail_at=2))
     with pytest.raises(RuntimeError, match="this cell fails"):
-        evaluate.main(argv)
+        evaluate_main(argv)
     header, *rows = (out / "matrix.csv").read_text().splitlines()
-    assert header.split(",") == evaluate.COLUMNS
+    assert header.split(",") == matrix.COLUMNS
     assert [r.split(",")[:3] for r in rows] == [["islanded", "rhpc", "none"]]
     assert len(json.loads((out / "matrix.json").read_text())["cells"]) == 1
     first = rows[0]
 
     # the same command again runs only the cells not yet done, and finishes the matrix
     calls.clear()
-    monkeypatch.setattr(evaluate, "evaluate", fake_evaluate(calls))
-    assert evaluate.main(argv) == 0
+    monkeypatch.setattr(matrix, "evaluate", fake_evaluate(calls))
+    assert evaluate_main(argv) == 0
     assert calls == ["bias", "ramp"]
     assert "(kept from matrix.json)" in capsys.readouterr().out
     _, *rows = (out / "matrix.csv").read_text().splitlines()
@@ -185,13 +182,13 @@ def test_finished_cells_survive_a_failing_cell_and_a_rerun_keeps_them(tmp_path, 
 
     # other settings (here the seeds) make every cell run again
     calls.clear()
-    assert evaluate.main([*argv, "--seeds", "2"]) == 0
+    assert evaluate_main([*argv, "--seeds", "2"]) == 0
     assert calls == ["none", "bias", "ramp"]
 
 
 def test_valid_models_pass_the_checks_and_play(models, tmp_path):
     out = tmp_path / "out"
-    assert evaluate.main([*BASE, "--episode-steps", ATTACK_STEPS, "--attackers", '["none"]',
+    assert evaluate_main([*BASE, "--episode-steps", ATTACK_STEPS, "--attackers", '["none"]',
                           "--attacker-models", json.dumps({"a": str(models["attacker"])}),
                           "--defender-models", json.dumps({"d": str(models["defender"])}),
                           "--out", str(out)]) == 0

@@ -1,11 +1,10 @@
-"""The pieces of population training (train/defender.py): ConcatVecEnv, ConstantFeatures and
-the split of envs over opponent groups."""
+"""The pieces of population training (train/defender.py, rhpc_env.lab.training.population):
+ConcatVecEnv, ConstantFeatures, the split of envs over opponent groups, the meta-strategy and
+the selection of the run's defender."""
 
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,18 +17,7 @@ from agents.policies import ConstantFeatures
 from rhpc_env.config import load_config
 from rhpc_env.envs.core import EnvOptions
 from rhpc_env.envs.opponent import ConcatVecEnv, OpponentVecEnv
-
-ROOT = Path(__file__).resolve().parent.parent
-
-
-def load_defender_script():
-    name = "train_defender_for_tests"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "train" / "defender.py")
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
+from rhpc_env.lab.training import population
 
 
 def short_cfg():
@@ -103,13 +91,13 @@ def test_constant_features_make_the_action_independent_of_the_observation():
     (16, [7, 1, 1], [12, 2, 2]),
 ])
 def test_split_gives_each_group_its_share_and_at_least_one_env(total, weights, sizes):
-    split = load_defender_script().split
+    split = population.split
     got = split(total, weights)
     assert got == sizes and sum(got) == total
 
 
 def test_select_round_takes_the_least_worst_shortfall_ties_to_the_later():
-    select = load_defender_script().select_round
+    select = population.select_round
     meta = {  # key r: the evaluation of round r - 1's defender
         2: {"a": {"shortfall": 0.3}, "b": {"shortfall": 0.0}},
         3: {"a": {"shortfall": 0.1}, "b": {"shortfall": 0.05}},
@@ -122,7 +110,7 @@ def test_select_round_takes_the_least_worst_shortfall_ties_to_the_later():
 def test_meta_weights_multiply_and_start_at_one(monkeypatch):
     """The meta-strategy multiplies each opponent's weight by 1 + gain * shortfall (no falling
     back once the defender catches up), a new opponent starting at 1."""
-    script = load_defender_script()
+    script = population
     returns = {"rhpc": {"none": -100.0, "bias": -100.0}, "rhpc-tuned": {"none": -150.0,
                                                                          "bias": -90.0}}
 
@@ -132,7 +120,7 @@ def test_meta_weights_multiply_and_start_at_one(monkeypatch):
 
     monkeypatch.setattr(script, "evaluate", fake_evaluate)
     monkeypatch.setattr(script, "SCRIPTED", ("none", "bias"))
-    args = script.Args(meta_seeds=2, meta_gain=10.0)
+    args = script.DefenderArgs(meta_seeds=2, meta_gain=10.0)
     first = script.meta_strategy(args, None, {}, {}, 0)
     assert first == {"none": {"weight": 1.0}, "bias": {"weight": 1.0}}
     meta = script.meta_strategy(args, Path("d.zip"), {}, {"none": {"weight": 2.0}}, 0)

@@ -22,6 +22,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 @pytest.fixture(scope="module")
 def tp():
+    """The predictor's training library (rhpc_env.lab.predictor_training)."""
+    from rhpc_env.lab import predictor_training
+
+    return predictor_training
+
+
+@pytest.fixture(scope="module")
+def script():
     """train/predictor.py, imported as a module (it is a script, not a package)."""
     path = ROOT / "train" / "predictor.py"
     spec = importlib.util.spec_from_file_location("train_predictor", path)
@@ -279,9 +287,9 @@ def test_trained_lstm_beats_hold_on_held_out_ramps(tp, trained):
     assert again["rmse_lstm_all"] < again["rmse_hold_all"]
 
 
-def test_training_script_smoke(tp, tmp_path, capsys):
+def test_training_script_smoke(script, tmp_path, capsys):
     out = tmp_path / "sub" / "lstm.npz"
-    rc = tp.main(["--synthetic", "--out", str(out), "--runs", "3", "--steps", "120",
+    rc = script.main(["--synthetic", "--out", str(out), "--runs", "3", "--steps", "120",
                   "--max-minutes", "0.02", "--epochs", "3", "--window", "60", "--seed", "1"])
     assert rc == 0 and out.is_file()
     report = json.loads(out.with_suffix(".json").read_text())
@@ -294,17 +302,24 @@ def test_training_script_smoke(tp, tmp_path, capsys):
     assert lstm.predict(state).shape == (2, 5, 5, 2)
     assert "ratio" in capsys.readouterr().out
     with pytest.raises(SystemExit):  # synthetic weights must not overwrite the shipped file
-        tp.main(["--synthetic"])
+        script.main(["--synthetic"])
 
 
-def test_channel_matches_the_simulator_link_model(tp):
-    """Delays 0..D with the freshest-packet rule; with D = 0 it is the plain loss mask."""
+def test_training_channel_is_the_simulator_link_model(tp):
+    """The training's channel is the simulator's (rhpc_env.cyber.channel.stream): delays 0..D
+    with the freshest-packet rule; with D = 0 it is the plain loss mask, a lost step holding the
+    last fresh value."""
+    from rhpc_env.cyber import channel
+
+    assert tp.channel is channel
     rng = np.random.default_rng(6)
     x = np.cumsum(rng.normal(0, 0.01, (40, 301, 2)), axis=1)
-    received, fresh = tp.channel(x, 0.1, 0, np.random.default_rng(1))
-    assert received is x and fresh[:, 0].all()
+    received, fresh = channel.stream(x, 0.1, 0, np.random.default_rng(1))
+    assert np.array_equal(received[fresh], x[fresh]) and fresh[:, 0].all()  # no delay
+    held = np.maximum.accumulate(np.where(fresh, np.arange(301), 0), axis=1)  # last fresh step
+    assert np.array_equal(received, np.take_along_axis(x, held[..., None], axis=1))
     assert abs(1 - fresh[:, 1:].mean() - 0.1) < 0.01
-    received, fresh = tp.channel(x, 0.1, 2, np.random.default_rng(1))
+    received, fresh = channel.stream(x, 0.1, 2, np.random.default_rng(1))
     # the held value is always some x(s) with s <= k, and its send step never goes back
     k = np.arange(301)
     match = (received[:, :, None, :] == x[:, None, :, :]).all(-1)  # (S, k, s)
@@ -315,7 +330,7 @@ def test_channel_matches_the_simulator_link_model(tp):
 
 
 def test_collect_stacks_simulator_runs(tp, monkeypatch):
-    """collect() calls rhpc_env.sim.attack_free_trajectories per config and stacks the runs."""
+    """collect() calls lab.trajectories.attack_free_trajectories per config, stacks the runs."""
     import types
 
     calls = []
@@ -324,7 +339,7 @@ def test_collect_stacks_simulator_runs(tp, monkeypatch):
         calls.append((cfg.mode, tuple(seeds), n_steps))
         return np.zeros((len(seeds), n_steps + 1, cfg.n_dg, 2))
 
-    monkeypatch.setitem(sys.modules, "rhpc_env.sim",
+    monkeypatch.setitem(sys.modules, "rhpc_env.lab.trajectories",
                         types.SimpleNamespace(attack_free_trajectories=fake))
     data = tp.collect(["islanded", "grid_connected"], [1, 2], 10)
     assert data.shape == (4, 11, 5, 2)

@@ -55,16 +55,17 @@ def test_scenario_fdi_attack_is_honoured_by_the_rl_envs(tmp_path):
 
 
 def test_unknown_fdi_attack_is_a_config_error(tmp_path):
-    with pytest.raises(ConfigError, match=r"fdi.attack: unknown attack 'nope'.*'exponential'"):
+    with pytest.raises(ConfigError, match=r"fdi\.attack must be a packaged attack, one of "
+                                          r".*'exponential'.*got str 'nope'"):
         load_config(scenario_yaml(tmp_path, fdi={"attack": "nope"}))
 
 
 def test_fixed_links_respect_the_f_local_bound(tmp_path):
     links = [["DG2", "DG3"], ["DG4", "DG3"], ["DG5", "DG3"]]
-    with pytest.raises(ConfigError, match=r"fdi.links: DG3 receives 3 compromised links .*"
-                                          r"more than f = 1"):
+    with pytest.raises(ConfigError, match=r"fdi\.links must be at most f = 1 compromised links "
+                                          r"into each receiver .*got DG3 with 3 compromised"):
         load_config(scenario_yaml(tmp_path, fdi={"links": links}))
-    with pytest.raises(ConfigError, match="DG3 receives 2 compromised links"):
+    with pytest.raises(ConfigError, match="got DG3 with 2 compromised links"):
         RHPCCore("islanded", 1, options=EnvOptions(
             compromised_links=[("DG2", "DG3"), ("DG4", "DG3")]))
     ok = load_config(scenario_yaml(tmp_path, fdi={"links": links, "f": 3, "per_node": 1}))
@@ -75,7 +76,7 @@ def test_fdi_attack_yaml_path_is_resolved_beside_the_config(tmp_path):
     (tmp_path / "mine.yaml").write_text("kind: bias\na: 0.05\n")
     cfg = load_config(scenario_yaml(tmp_path, fdi={"attack": "mine.yaml"}))
     assert cfg.fdi.attack == str(tmp_path / "mine.yaml")
-    with pytest.raises(ConfigError, match="fdi.attack: file"):
+    with pytest.raises(ConfigError, match=r"fdi\.attack must be .*, got file '.*missing"):
         load_config(scenario_yaml(tmp_path, fdi={"attack": "missing.yaml"}))
 
 
@@ -111,8 +112,8 @@ def test_actions_not_a_dict_is_a_clear_error():
 
 
 def test_episode_steps_has_an_upper_bound(tmp_path):
-    with pytest.raises(ConfigError, match=f"episode_steps: allowed range is \\[1, "
-                                          f"{MAX_EPISODE_STEPS}\\]"):
+    with pytest.raises(ConfigError, match=f"episode_steps must be an integer in \\[1, "
+                                          f"{MAX_EPISODE_STEPS}\\], got int 10000000"):
         load_config(scenario_yaml(tmp_path, episode_steps=10**7))
     with pytest.raises(ValueError, match=r"episode_steps must be an integer in \[1, 1000000\] "
                                          r"or None, got int 10000000"):
@@ -126,7 +127,7 @@ def test_batch_that_would_not_fit_in_memory_is_refused():
 
 
 def test_replay_record_window_has_an_upper_bound():
-    with pytest.raises(ConfigError, match=r"record_s: allowed range is \(0, 60.0\] s"):
+    with pytest.raises(ConfigError, match=r"record_s must be a finite number in \(0, 60\]"):
         attack_from_dict({"kind": "replay", "record_s": 1e7})
 
 
@@ -314,26 +315,29 @@ BAD_OPTIONS = [
     ("sigma_per_node", "yes", TypeError, r"sigma_per_node must be a bool \(True or False\)"),
     ("sigma_per_node", 1, TypeError, "sigma_per_node must be a bool"),
     ("twin", "no", TypeError, r"twin must be a bool \(True or False\) or None"),
-    ("attacks", "nosuch", ValueError, r"attacks must be .*'bias'.*got the unknown attack 'nosuch'"),
-    ("attacks", ["bias", "nosuch"], ValueError, "unknown attack 'nosuch'"),
+    ("attacks", "nosuch", ValueError, r"attacks must be .*'bias'.*, got str 'nosuch'"),
+    ("attacks", ["bias", "nosuch"], ValueError,
+     r"attacks\[1\] must be .*'bias'.*, got str 'nosuch'"),
     ("attacks", [], TypeError, "attacks must be None, 'suite', 'none', a packaged attack"),
     ("attacks", 3, TypeError, "attacks must be None"),
-    ("attacks", "missing.yaml", ValueError, "attacks names the file 'missing.yaml', which does"),
+    ("attacks", "missing.yaml", ValueError,
+     "attacks must be the path of an existing YAML file, got str 'missing.yaml'"),
     ("compromised_links", "garbage", TypeError,
      r"compromised_links must be 'config', None or a list of \(sender, receiver\) pairs"),
     ("compromised_links", [("DG1", "DG2", "DG3")], TypeError, "compromised_links must be"),
     ("compromised_links", [("DG1", 2)], TypeError, "compromised_links must be"),
-    ("compromised_links", [("DG1", "DG1")], ValueError, r"\('DG1', 'DG1'\) is no link"),
-    ("phi_max", 1e300, ValueError, r"phi_max must be a finite number > 0, in \[1e-06, 1e\+15\]"),
+    ("compromised_links", [("DG1", "DG1")], ValueError, r"compromised_links\[0\] must be a "
+     r"\(sender, receiver\) pair of two different DGs, got tuple \('DG1', 'DG1'\)"),
+    ("phi_max", 1e300, ValueError, r"phi_max must be a finite number in \[1e-06, 1e\+15\], got "),
     ("phi_max", float("nan"), ValueError, "phi_max must be a finite number"),
     ("phi_max", float("inf"), ValueError, "phi_max must be a finite number"),
-    ("phi_max", 0, ValueError, "phi_max must be a finite number > 0"),
+    ("phi_max", 0, ValueError, r"phi_max must be a finite number in \[1e-06, 1e\+15\], got int 0"),
     ("phi_max", "1", TypeError, "phi_max must be a finite number"),
-    ("sigma_max", -1.0, ValueError, r"sigma_max must be a finite number > 0, in \[1e-06, 1e\+06\]"),
+    ("sigma_max", -1.0, ValueError, r"sigma_max must be a finite number in \[1e-06, 1e\+06\]"),
     ("lambda_alarm", float("inf"), ValueError, r"lambda_alarm must be a finite number in \[0, "),
     ("energy_cost", -0.1, ValueError, "energy_cost must be a finite number in"),
     ("false_alarm_cost", False, TypeError, "false_alarm_cost must be a finite number"),
-    ("freq_scale_hz", 1e-300, ValueError, "freq_scale_hz must be a finite number > 0"),
+    ("freq_scale_hz", 1e-300, ValueError, r"freq_scale_hz must be a finite number in \[1e-06, "),
     ("knowledge", 1, TypeError, "knowledge must be one of 'links' or 'full'"),
     ("knowledge", "all", ValueError, "knowledge must be one of 'links' or 'full'"),
     ("predictor", "oracle", ValueError, "predictor must be one of None, 'hold' or 'lstm'"),
@@ -364,12 +368,12 @@ def test_bad_options_are_refused_at_construction(make):
 
 
 def test_scenario_dependent_options_name_the_option():
-    with pytest.raises(ConfigError, match=r"compromised_links\[1\] = \('DG1', 'DG9'\) must name "
-                                          r"two DGs of the scenario"):
+    with pytest.raises(ConfigError, match=r"compromised_links\[1\] must be a pair of DGs of the "
+                                          r"scenario, \['DG1', .*, got tuple \('DG1', 'DG9'\)"):
         RHPCCore("islanded", 1, options=EnvOptions(
             compromised_links=[("DG1", "DG2"), ("DG1", "DG9")]))
-    with pytest.raises(ConfigError, match=r"per_node = 2 exceeds the scenario's fdi.f = 1.*"
-                                          r"allowed range is \[0, 1\]"):
+    with pytest.raises(ConfigError, match=r"per_node must be an integer in \[0, 1\] \(the "
+                                          r"scenario's fdi.f.*, got int 2"):
         RHPCCore("islanded", 1, options=EnvOptions(per_node=2))
     with pytest.raises(TypeError, match="num_envs must be an integer >= 1"):
         RHPCCore("islanded", 2.0)

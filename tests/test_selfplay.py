@@ -1,4 +1,4 @@
-"""train/selfplay.py: RLlib self-play (attacker and defender in turn).
+"""train/selfplay.py and rhpc_env.lab.selfplay: RLlib self-play (attacker and defender in turn).
 
 Without ray (the default suite, fast): ``--help``, the argument errors and the missing-ray
 message, with ``import ray`` made to fail. With ray (``/tmp/rl/bin/python -m pytest -q
@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -29,6 +30,9 @@ def load_script():
 
 
 selfplay = load_script()
+from rhpc_env.lab import selfplay as lab  # noqa: E402
+from rhpc_env.lab import selfplay_scaling  # noqa: E402
+from rhpc_env.lab.training import parse_args  # noqa: E402
 
 
 @pytest.fixture
@@ -61,23 +65,34 @@ def test_help_works_without_ray(no_ray, capsys):
 
 
 def test_yaml_defaults_pass_validation():
-    args = selfplay.parse_args(selfplay.Args, "selfplay", [])
-    selfplay.validate(args)
-    assert args == selfplay.Args()
+    args = parse_args(lab.SelfPlayArgs, lab.SCRIPT, [])
+    lab.validate(args)
+    assert args == lab.SelfPlayArgs()
 
 
 BAD = [
-    (["--phases", "0"], ">= 1"), (["--iters-per-phase", "-1"], ">= 1"),
-    (["--num-env-runners", "-1"], "in [0, 1024]"), (["--train-batch-size", "1"], ">= 2"),
-    (["--minibatch-size", "5000"], "in [1, --train-batch-size = 4000]"),
-    (["--num-epochs", "0"], ">= 1"), (["--learning-rate", "0"], "in (0, 1]"),
-    (["--gamma", "1.5"], "in (0, 1]"), (["--gae-lambda", "1.5"], "in [0, 1]"),
-    (["--vf-clip-param", "0"], "> 0"), (["--seed", "-1"], "in [0, 2147483647]"),
-    (["--episode-steps", "150"], "> 200"), (["--net-arch", "[]"], "layer sizes"),
-    (["--env", "RHPC-Islanded-Defender-v0"], "PettingZoo id"),
-    (["--knowledge", "all"], "'links' or 'full'"), (["--phi-max", "0"], "> 0"),
-    (["--predictor", "oracle"], "'hold' or 'lstm'"), (["--num-cpus", "0"], ">= 1"),
-    (["--scaling-runners", "[0, 2]"], "integers >= 1"), (["--eval-seeds", "-1"], ">= 0"),
+    (["--phases", "0"], "must be an integer >= 1, got int 0"),
+    (["--iters-per-phase", "-1"], "must be an integer >= 1, got int -1"),
+    (["--num-env-runners", "-1"], "must be an integer in [0, 1024], got int -1"),
+    (["--train-batch-size", "1"], "must be an integer >= 2, got int 1"),
+    (["--minibatch-size", "5000"],
+     "must be an integer in [1, --train-batch-size = 4000], got int 5000"),
+    (["--num-epochs", "0"], "must be an integer >= 1, got int 0"),
+    (["--learning-rate", "0"], "must be a finite number in (0, 1], got float 0.0"),
+    (["--gamma", "1.5"], "must be a finite number in (0, 1], got float 1.5"),
+    (["--gae-lambda", "1.5"], "must be a finite number in [0, 1], got float 1.5"),
+    (["--vf-clip-param", "0"], "must be a finite number > 0, got float 0.0"),
+    (["--seed", "-1"], "must be an integer in [0, 2147483647], got int -1"),
+    (["--episode-steps", "150"], "must be > 200 (the attacker acts from fdi.start_s"),
+    (["--net-arch", "[]"], "must be a non-empty list of layer sizes >= 1, got list []"),
+    (["--env", "RHPC-Islanded-Defender-v0"], "must be a PettingZoo id"),
+    (["--knowledge", "all"], "must be one of 'links' or 'full', got str 'all'"),
+    (["--phi-max", "0"], "must be a finite number > 0, got float 0.0"),
+    (["--predictor", "oracle"], "must be one of None, 'hold' or 'lstm', got str 'oracle'"),
+    (["--num-cpus", "0"], "must be an integer >= 1 or None, got int 0"),
+    (["--scaling-runners", "[0, 2]"],
+     "must be a non-empty list of integers >= 1, got list [0, 2]"),
+    (["--eval-seeds", "-1"], "must be an integer >= 0, got int -1"),
     (["--run-name", "a/b"], "folder name"), (["--overwrite"], "needs --run-name"),
 ]
 
@@ -106,7 +121,7 @@ def fake_run(root, **changes):
     """A run folder as a new run leaves it, without any phase checkpoint."""
     folder = root / "r"
     folder.mkdir(parents=True)
-    args = dataclasses.replace(selfplay.Args(), out=str(root), run_name="r", **changes)
+    args = dataclasses.replace(lab.SelfPlayArgs(), out=str(root), run_name="r", **changes)
     (folder / "args.json").write_text(json.dumps(dataclasses.asdict(args)))
     (root / "latest.json").write_text(json.dumps({"run": "r"}))
     return folder
@@ -129,14 +144,14 @@ def test_scaling_markdown_and_prediction():
            "runner_us_per_step": 1000.0, "pids": [1]}
     split = {"env_runners": 1, "train_batch_size": 2000, "iteration_s": 3.0,
              "sampling_s": 2.0, "learning_s": 1.0}
-    pred = selfplay.predict(1000.0, split)
+    pred = selfplay_scaling.predict(1000.0, split)
     assert pred[0]["env_steps_per_s"] == pytest.approx(2000 / 3.0)
     assert pred[-1]["env_runners"] == 64 and pred[-1]["env_steps_per_s"] < 2000  # learner bound
     res = {"env": "RHPC-Islanded-v0", "episode_steps": 1000, "predictor": "lstm", "cores": 2,
            "load_average": [1.0, 1.0, 1.0], "steps_per_runner": 3000, "rows": [row],
            "profile_one_runner": None, "iteration": split, "per_runner_rate": 1000.0,
            "prediction": pred}
-    text = selfplay.scaling_markdown(res)
+    text = selfplay_scaling.scaling_markdown(res)
     assert "| 1 | 1000 | 1000 | 25.0% | 250 | 1000 |" in text and "| 64 |" in text
 
 
@@ -194,3 +209,41 @@ def test_rllib_two_env_runners_checkpoint_and_resume(tmp_path):
     assert json.loads((folder / "state.json").read_text())["phases_done"] == 2
     for m in rep2["evaluation"]["matchups"]:
         assert m["defender_reward"] is not None and m["collapsed"] == 0.0
+
+
+# ------------------------------------------------------------------------------------------
+# The final evaluation: rhpc_env.lab.evaluation.evaluate over policy callables (without ray)
+
+
+def test_final_evaluation_scores_policy_callables_with_evaluate(monkeypatch):
+    """The trained policies play through ``evaluate``: a trained defender that always plays
+    action 0 scores as the paper's sigma, the matchups without attack have no attacker reward,
+    and every row has the report's keys plus evaluate's detection metrics."""
+    from rhpc_env.lab import rllib
+    from rhpc_env.lab.evaluation import Matchup, evaluate, matchup_core
+
+    args = dataclasses.replace(lab.SelfPlayArgs(), episode_steps=205, eval_seeds=2,
+                               predictor="hold")
+    opts = lab.make_env_options(**lab.env_options(args))
+    spaces = matchup_core(Matchup("islanded", "rhpc", "learned"), 1, opts).action_spaces
+
+    def zeros(algo, role, filters):
+        return lambda obs: np.zeros((len(obs), spaces[role].shape[-1]), np.float32)
+
+    monkeypatch.setattr(rllib, "obs_filters", lambda algo: {})
+    monkeypatch.setattr(rllib, "deterministic_policy", zeros)
+    ev = lab.evaluate_final(None, args)
+    assert ev["seeds"] == [400_000, 400_001]
+    rows = {(m["attacker"], m["defender"]): m for m in ev["matchups"]}
+    assert list(rows) == list(lab.MATCHUPS)
+    for row in rows.values():
+        assert set(row) == {"attacker", "defender", *lab.REPORT_METRICS}
+    for d in ("paper sigma", "trained"):
+        assert rows[("none", d)]["attacker_reward"] is None
+        assert rows[("trained", d)]["attacker_reward"] is not None
+    for a in ("trained", "none"):
+        assert {**rows[(a, "trained")], "defender": ""} == {**rows[(a, "paper sigma")],
+                                                            "defender": ""}
+    direct = evaluate(Matchup("islanded", "rhpc", "none"), ev["seeds"], opts, alarm_counts=True)
+    assert rows[("none", "paper sigma")]["defender_reward"] == direct["defender_return"].mean()
+    assert rows[("none", "paper sigma")]["false_alarms"] == direct["false_alarms"].mean()

@@ -1,5 +1,7 @@
-"""The time-scale separation the packaged scenarios are built on (train/timescales.py)."""
+"""The time-scale separation the packaged scenarios are built on (rhpc_env.lab.timescales,
+train/timescales.py)."""
 
+import subprocess
 import sys
 from pathlib import Path
 
@@ -7,9 +9,9 @@ import numpy as np
 import pytest
 
 from rhpc_env.config import load_config
+from rhpc_env.lab import timescales
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "train"))
-import timescales  # noqa: E402
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_settling_time_of_a_first_order_step():
@@ -36,3 +38,12 @@ def test_packaged_secondary_is_several_times_slower_than_the_primary():
     assert secondary >= 3 * primary, (primary, secondary)
     fast = timescales.variant_config(cfg, 0.3, cfg.dynamics.tau_f_s, cfg.dynamics.tau_gfl_s)
     assert timescales.secondary_settling(fast) < timescales.primary_settling(fast)
+
+
+def test_script_checks_its_flags():
+    """train/timescales.py is a command line over the library: --help, and --seeds < 1 refused."""
+    script = str(ROOT / "train" / "timescales.py")
+    out = subprocess.run([sys.executable, script, "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "--seeds" in out.stdout
+    bad = subprocess.run([sys.executable, script, "--seeds", "0"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--seeds must be >= 1, got 0" in bad.stderr

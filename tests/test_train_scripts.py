@@ -1,8 +1,10 @@
 """The training scripts end to end with tiny budgets (subprocesses), in their run folders, and
 resume after a SIGKILL (tests/test_training_reliability.py checks the other guarantees)."""
 
+import dataclasses
 import json
 import os
+import runpy
 import signal
 import subprocess
 import sys
@@ -119,3 +121,35 @@ def test_bad_argument_is_a_clear_error(tmp_path):
 def test_predictor_training_script_synthetic(tmp_path):
     run("predictor.py", "--synthetic", "--max-minutes", 0.2, "--out", tmp_path / "p.npz")
     assert (tmp_path / "p.npz").is_file() and (tmp_path / "p.json").is_file()
+
+
+THIN = ("adversary", "defender", "exploit", "evaluate")
+
+
+@pytest.mark.parametrize("name", THIN)
+def test_the_scripts_are_thin_command_lines_over_the_library(name):
+    """An Args dataclass of the library and a main that calls it: at most 300 lines, no other
+    script run or loaded (no script-calls-script path), no load_script anywhere."""
+    import ast
+
+    text = (ROOT / "train" / f"{name}.py").read_text()
+    assert len(text.splitlines()) <= 300
+    tree = ast.parse(text)
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not imported & {"runpy", "importlib", "importlib.util", "subprocess"}
+    assert not any(m.startswith("train") for m in imported if m)
+    assert "load_script" not in text and "train/adversary.py\", " not in text
+    defined = {n.name for n in tree.body if isinstance(n, ast.FunctionDef | ast.ClassDef)}
+    assert defined == {"main"}
+    namespace = runpy.run_path(str(ROOT / "train" / f"{name}.py"))
+    assert dataclasses.is_dataclass(namespace["Args"])
+    assert namespace["Args"].__module__.startswith("rhpc_env.lab.training.")
+
+
+def test_no_load_script_in_the_package():
+    import rhpc_env.lab.training as training
+
+    assert not hasattr(training, "load_script")
+    for path in (ROOT / "rhpc_env").rglob("*.py"):
+        assert "def load_script" not in path.read_text(), path

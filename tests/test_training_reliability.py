@@ -6,11 +6,13 @@ copied for each test that changes it. Signals and a second process holding a run
 subprocesses (the SIGKILL resume test is in test_train_scripts.py).
 """
 
+import dataclasses
 import errno
 import fcntl
 import json
 import os
 import re
+import runpy
 import shutil
 import signal
 import subprocess
@@ -25,7 +27,15 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 
-from rhpc_env.lab.training import ProgressBar, load_script, run_script
+from rhpc_env.lab.training import ProgressBar, parse_args, run_script
+from rhpc_env.lab.training.best_response import AdversaryArgs
+from rhpc_env.lab.training.best_response import validate as validate_adversary
+from rhpc_env.lab.training.exploitability import ExploitArgs
+from rhpc_env.lab.training.exploitability import validate as validate_exploit
+from rhpc_env.lab.training.matrix import MatrixArgs
+from rhpc_env.lab.training.matrix import validate as validate_matrix
+from rhpc_env.lab.training.population import DefenderArgs
+from rhpc_env.lab.training.population import validate as validate_defender
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY_PPO = ["--num-envs", "2", "--n-steps", "64", "--batch-size", "64", "--eval-seeds", "1",
@@ -33,18 +43,17 @@ TINY_PPO = ["--num-envs", "2", "--n-steps", "64", "--batch-size", "64", "--eval-
 FINISHED_STEPS = 512  # 4 rollouts of 128; checkpoints kept at 384 and 512
 
 
-def script(name):
-    """``train/<name>.py`` as the module the scripts themselves load (``training.load_script``;
-    its ``main(argv)`` runs the script in-process)."""
-    return load_script(ROOT / "train" / f"{name}.py")
+def main_of(name):
+    """The ``main(argv)`` of the command line ``train/<name>.py`` (run in-process)."""
+    return runpy.run_path(str(ROOT / "train" / f"{name}.py"))["main"]
 
 
-adversary, defender, evaluate = script("adversary"), script("defender"), script("evaluate")
-exploit = script("exploit")
+adversary, defender, evaluate = main_of("adversary"), main_of("defender"), main_of("evaluate")
+exploit = main_of("exploit")
 
 
-def run(module, *argv):
-    return module.main([str(a) for a in argv])
+def run(main, *argv):
+    return main([str(a) for a in argv])
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -82,10 +91,10 @@ def truncate(path):
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
 
-def refused(module, argv, capsys):
+def refused(main, argv, capsys):
     """Run a script that must refuse: exit status 2, no traceback; returns its stderr."""
     with pytest.raises(SystemExit) as exc:
-        run(module, *argv)
+        run(main, *argv)
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err
@@ -139,30 +148,75 @@ TINY = {"adversary": ["--total-timesteps", "128", *TINY_PPO],
                         ("evaluate", BAD_EVALUATE))
     for bad in cases])
 def test_bad_arguments_are_refused_before_any_work(name, bad, finished, tmp_path, capsys):
-    module = {"adversary": adversary, "defender": defender, "evaluate": evaluate}[name]
+    main = {"adversary": adversary, "defender": defender, "evaluate": evaluate}[name]
     root = finished if name == "adversary" else tmp_path / "out"
     before = snapshot(finished)
     tiny = TINY[name]  # were a bad value accepted, the run would stay short
-    err = refused(module, [*tiny, *bad, "--out", root], capsys)
+    err = refused(main, [*tiny, *bad, "--out", root], capsys)
     last = err.strip().splitlines()[-1]
     assert "error: " in last and bad[0] in last
     assert snapshot(finished) == before
     assert not (tmp_path / "out").exists()
 
 
-def test_yaml_defaults_pass_validation():
-    for module, name in ((adversary, "adversary"), (defender, "defender"),
-                         (evaluate, "evaluate")):
-        args = module.parse_args(module.Args, name, [])
-        module.validate(args)
-        assert args == module.Args()
+ARGS = [(AdversaryArgs, validate_adversary), (DefenderArgs, validate_defender),
+        (MatrixArgs, validate_matrix), (ExploitArgs, validate_exploit)]
+
+
+@pytest.mark.parametrize("cls, validate", ARGS, ids=[c.CONFIG for c, _ in ARGS])
+def test_yaml_defaults_pass_validation(cls, validate):
+    args = parse_args(cls, cls.CONFIG, [])
+    validate(args)
+    assert args == cls()
+
+
+@pytest.mark.parametrize("cls", [c for c, _ in ARGS], ids=[c.CONFIG for c, _ in ARGS])
+def test_the_yaml_and_the_args_agree_key_for_key(cls):
+    """The packaged YAML is the one source of every default: each key a field, each field a
+    key, in the same order, the dataclass's default that very value."""
+    from rhpc_env.config import read_yaml, resolve_path
+
+    values = read_yaml(resolve_path(cls.CONFIG, subdir="train"))
+    fields = dataclasses.fields(cls)
+    assert list(values) == [f.name for f in fields]
+    defaults = dataclasses.asdict(cls())
+    for name, value in values.items():
+        assert defaults[name] == (tuple(value) if isinstance(value, list) else value), name
+
+
+def test_a_yaml_that_disagrees_with_its_args_stops_the_import(tmp_path):
+    from rhpc_env.config.fields import Int, ranged
+    from rhpc_env.lab.training import yaml_defaults
+
+    path = tmp_path / "tiny.yaml"
+    path.write_text("steps: 3\nextra: 1\n")
+
+    def declare():
+        @dataclasses.dataclass(frozen=True)
+        @yaml_defaults(str(path))
+        class Tiny:
+            steps: int = ranged(rule=Int(1))
+            seed: int = ranged()
+
+    with pytest.raises(TypeError, match=r"keys \['extra', 'seed'\] are in only one of them"):
+        declare()
+    path.write_text("steps: 3\nseed: 7\n")
+
+    @dataclasses.dataclass(frozen=True)
+    @yaml_defaults(str(path))
+    class Tiny:
+        steps: int = ranged(rule=Int(1))
+        seed: int = ranged()
+
+    assert Tiny() == Tiny(steps=3, seed=7)
+    assert dataclasses.fields(Tiny)[0].metadata["rule"] == Int(1)
 
 
 def test_negative_timesteps_after_a_finished_run_leave_it_untouched(finished, capsys):
     folder = run_folder(finished)
     model, report = (folder / "model.zip").read_bytes(), (folder / "report.json").read_bytes()
     err = refused(adversary, ["--total-timesteps", -5, "--out", finished], capsys)
-    assert "--total-timesteps must be >= 1" in err
+    assert "--total-timesteps must be an integer >= 1, got int -5" in err
     assert (folder / "model.zip").read_bytes() == model
     assert (folder / "report.json").read_bytes() == report
     assert {p.name for p in finished.iterdir()} == {"latest.json", folder.name}
@@ -417,7 +471,7 @@ def test_an_interrupt_checkpoints_the_steps_learned_and_resume_continues(tmp_pat
                                                                        capsys):
     root = tmp_path / "adv"
     interrupt_at(monkeypatch, "attacker", 3 * 128 + 10)  # in the 4th rollout, no checkpoint yet
-    assert run_script(adversary.main, [str(a) for a in [
+    assert run_script(adversary, [str(a) for a in [
         "--total-timesteps", 1024, "--checkpoint-every", 10**6, *TINY_PPO, "--out", root,
         "--run-name", "r"]]) == 130
     err = capsys.readouterr().err
@@ -473,7 +527,7 @@ def test_defender_continues_an_interrupted_round_in_its_phase(tmp_path, monkeypa
                              "--meta-seeds", 1, "--attacker-eval-seeds", 1, *TINY_PPO, "--out",
                              root, "--run-name", "d"]]
     interrupt_at(monkeypatch, "round 1 defender", 128 + 4)
-    assert run_script(defender.main, argv) == 130
+    assert run_script(defender, argv) == 130
     ckpt = here / "checkpoints" / "ckpt_000000128.zip"
     assert last_line(capsys.readouterr().err).endswith(
         f": interrupted in round 1's defender phase at 128 steps; checkpoint written to {ckpt}; "
@@ -481,7 +535,7 @@ def test_defender_continues_an_interrupted_round_in_its_phase(tmp_path, monkeypa
     assert json.loads((here / "interrupted.json").read_text())["phase"] == "defender"
 
     interrupt_at(monkeypatch, "attacker", 128 + 4)
-    assert run_script(defender.main, ["--resume", "--out", str(root)]) == 130
+    assert run_script(defender, ["--resume", "--out", str(root)]) == 130
     out, err = capsys.readouterr()
     assert "continuing round 1 in its defender phase" in out
     ckpt = here / "attacker" / "checkpoints" / "ckpt_000000128.zip"
@@ -511,11 +565,11 @@ EXPLOIT_TINY = ["--defenders", '["median"]', "--seeds", "[0]", "--total-timestep
 
 @pytest.mark.parametrize("name", ["adversary", "defender", "exploit"])
 def test_an_out_that_cannot_be_written_is_refused_before_any_work(name, tmp_path, capsys):
-    module = {"adversary": adversary, "defender": defender, "exploit": exploit}[name]
+    main = {"adversary": adversary, "defender": defender, "exploit": exploit}[name]
     blocker = tmp_path / "file"
     blocker.write_text("")
     out = blocker / "runs"
-    err = refused(module, [*TINY.get(name, EXPLOIT_TINY), "--out", out], capsys)
+    err = refused(main, [*TINY.get(name, EXPLOIT_TINY), "--out", out], capsys)
     assert f"error: --out: cannot write into {out} (Not a directory)" in last_line(err)
 
 
@@ -525,7 +579,7 @@ def test_a_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(PPO, "save", no_space)
     root = tmp_path / "adv"
-    assert run_script(adversary.main, [*TINY["adversary"], "--out", str(root),
+    assert run_script(adversary, [*TINY["adversary"], "--out", str(root),
                                        "--run-name", "r"]) == 1
     err = capsys.readouterr().err
     ckpt = root / "r" / "checkpoints" / "ckpt_000000128.zip"
@@ -539,14 +593,14 @@ def test_a_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch, capsys):
 
 
 def test_int_flags_take_scientific_notation_and_underscores(capsys):
-    args = adversary.parse_args(adversary.Args, "adversary", [
+    args = parse_args(AdversaryArgs, "adversary", [
         "--total-timesteps", "1e6", "--checkpoint-every", "25_000", "--eval-seed-start", "2.5e5"])
     assert (args.total_timesteps, args.checkpoint_every, args.eval_seed_start) == (
         1_000_000, 25_000, 250_000)
     assert type(args.total_timesteps) is int
     for bad in ("1.5", "1e-3", "1__0"):
         with pytest.raises(SystemExit) as exc:
-            adversary.parse_args(adversary.Args, "adversary", ["--total-timesteps", bad])
+            parse_args(AdversaryArgs, "adversary", ["--total-timesteps", bad])
         assert exc.value.code == 2
         assert "argument --total-timesteps: must be an integer" in last_line(
             capsys.readouterr().err)
@@ -603,10 +657,10 @@ def test_model_arguments_are_dry_checked_before_any_work(finished, tmp_path, cap
         err = refused(defender, [*TINY["defender"], "--attacker-models",
                                  json.dumps({"a": str(path)}), "--out", out], capsys)
         assert "--attacker-models: 'a': " in last_line(err) and message in last_line(err), err
-    for module, argv in ((exploit, [*EXPLOIT_TINY, "--defender-models",
+    for main, argv in ((exploit, [*EXPLOIT_TINY, "--defender-models",
                                     json.dumps({"t": str(attacker)})]),
                          (adversary, [*TINY["adversary"], "--defender", "rhpc-tuned",
                                       "--defender-model", attacker])):
-        err = refused(module, [*argv, "--out", out], capsys)
+        err = refused(main, [*argv, "--out", out], capsys)
         assert "is a trained attacker model" in last_line(err), err
     assert not out.exists()

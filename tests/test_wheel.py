@@ -70,7 +70,7 @@ def test_list_attacks_is_the_packaged_suite() -> None:
 def test_list_attacks_refuses_an_empty_suite(monkeypatch: pytest.MonkeyPatch,
                                               tmp_path: Path) -> None:
     """No packaged attack is a broken install, not an empty suite run silently attack-free."""
-    monkeypatch.setattr(rhpc_env.config, "config_dir", lambda: tmp_path)
+    monkeypatch.setattr(rhpc_env.config.files, "config_dir", lambda: tmp_path)
     monkeypatch.setattr(attacks, "config_dir", lambda: tmp_path)
     with pytest.raises(ConfigError, match="no packaged attacks"):
         attacks.list_attacks()

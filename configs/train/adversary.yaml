@@ -1,5 +1,7 @@
 # Defaults of train/adversary.py: a stealthy FDI attacker (SB3 PPO) against the RHPC reference
-# defender. Every key is also a command-line flag (python train/adversary.py --help).
+# defender.
+# The one source of these defaults: AdversaryArgs (rhpc_env.lab.training.best_response) reads them,
+# its fields declare the allowed values; every key is a flag (python train/adversary.py --help).
 env: RHPC-Islanded-v0          # or RHPC-GridConnected-v0
 defender: rhpc                 # the defender trained against: rhpc (paper's sigma), wmsr, median,
                                # traditional, rhpc-no-attention, or rhpc-tuned with defender_model

@@ -1,4 +1,6 @@
 # Defaults of train/evaluate.py: the robustness matrix (defenders x attackers x modes).
+# The one source of these defaults: MatrixArgs (rhpc_env.lab.training.matrix) reads them,
+# its fields declare the allowed values; every key is a flag (python train/evaluate.py --help).
 modes: [islanded, grid_connected]
 defenders: [rhpc, rhpc-no-attention, traditional, wmsr, median]
 attackers: [none, bias, ramp, sinusoid, exponential, replay, covert]

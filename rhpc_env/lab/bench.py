@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m rhpc_env.lab.bench powerflow|core|env [--json]``, measured side by side.
+"""Benchmarks: ``python -m rhpc_env.lab.bench powerflow|core|env|render [--json]``, side by side.
 
 ``powerflow``: two sets of 1,000 operating points per mode, each solved by ``pandapower.runpp``
 (the reference, with numba as installed beside it) and by our Z-bus solver:
@@ -46,6 +46,9 @@ before the env figures; the ratio ANDES / ours.
 ``speedup_vs_andes_default_step`` is the same with ours at the default dt = 10 ms (200 calls,
 one RK4 step each; ANDES still at 1 ms). Both are null where andes is not importable (it is
 imported lazily, only for this figure), whatever ``--physics``.
+
+``render``: frames per second of the envs' renderer (one figure, its artists updated) against
+a full redraw of the same episode's histories (:func:`bench_render`).
 """
 
 from __future__ import annotations
@@ -57,14 +60,16 @@ import time
 import typing
 import warnings
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from rhpc_env import sim
 from rhpc_env.config import Physics, ScenarioConfig, load_config
-from rhpc_env.grid.network import gfm_source_net, make_net, write_gfm_source_row
-from rhpc_env.grid.powerflow import PowerFlowResult, build_feeder, solve
+from rhpc_env.grid.dynamics import gfm_source_net, write_gfm_source_row
+from rhpc_env.grid.network import make_net
+from rhpc_env.grid.powerflow import GridResult, build_feeder, solve
 from rhpc_env.lab.pandapower_reference import (
     random_operating_points,
     runpp_reference,
@@ -98,7 +103,7 @@ def _time_runpp(
     return seconds, dv, dp
 
 
-def _time_single(feeder, points, warm: bool = False) -> tuple[np.ndarray, PowerFlowResult]:
+def _time_single(feeder, points, warm: bool = False) -> tuple[np.ndarray, GridResult]:
     """Per-point seconds of B = 1 solves (warm: from the previous solution) and the results."""
     pl, ql, ps, qs = points
     seconds = np.empty(len(pl))
@@ -111,10 +116,10 @@ def _time_single(feeder, points, warm: bool = False) -> tuple[np.ndarray, PowerF
         seconds[row] = time.perf_counter() - start
         v = r.v_complex if warm else None
         results.append(r)
-    stacked = PowerFlowResult(**{
+    stacked = GridResult(**{
         f: (np.concatenate([getattr(r, f) for r in results]) if f != "iterations"
             else max(r.iterations for r in results))
-        for f in PowerFlowResult.__dataclass_fields__})
+        for f in GridResult.__dataclass_fields__ if getattr(results[0], f) is not None})
     return seconds, stacked
 
 
@@ -291,8 +296,10 @@ def _print_core(rows: dict) -> None:
 ENV_SECTIONS = {
     "power flow": [("rhpc_env/grid/powerflow.py", "solve"), ("rhpc_env/grid/dynamics.py", "step")],
     "protocol": [("rhpc_env/control/attention.py", "update"),
+                 ("rhpc_env/control/attention.py", "update_with_weights"),
                  ("rhpc_env/control/attention.py", "attention_weights"),
                  ("rhpc_env/control/protocols.py", "step"),
+                 ("rhpc_env/control/protocols.py", "advance"),
                  ("rhpc_env/control/protocols.py", "activation"),
                  ("rhpc_env/control/protocols.py", "reference_update")],
     "cyber layer": [("rhpc_env/cyber/detectors.py", "detect"),
@@ -411,7 +418,7 @@ def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
     import gymnasium
 
     import rhpc_env
-    from rhpc_env import sim
+    from rhpc_env.grid import physics as grid_physics
 
     vs_andes, vs_andes_default = andes_speedups()  # first: a fresh process, as the tests
     rng = np.random.default_rng(seed)
@@ -421,10 +428,10 @@ def bench_env(steps: int = 3000, baseline_steps: int = 60, vec_steps: int = 60,
     single_s = min(_parallel_rollout(env, steps // REPEATS, rng) for _ in range(REPEATS))
     shares = _breakdown(env, min(steps, 1000), rng)
     baseline_s = None
-    if physics == "quasi_static":
-        target, name, patched = sim, "solve", _runpp_solver(env.core.cfg)
+    if physics == "quasi_static":  # what the physics interface calls (grid/physics.py)
+        target, name, patched = grid_physics, "solve", _runpp_solver(env.core.cfg)
     else:
-        target, name = sim.dynamics, "step"
+        target, name = grid_physics.dynamics, "step"
         patched = _runpp_dynamics(env.core.cfg, env.core.params.dynamics)
     original = getattr(target, name)
     setattr(target, name, patched)
@@ -487,6 +494,76 @@ def _dynamics_options(parser: argparse.ArgumentParser) -> None:
                         help="override dynamics.scheme (physics: dynamic)")
 
 
+def bench_render(
+    config: Any = "islanded", steps: int | None = None, frames: int = 20, seed: int = 0,
+    predictor: str = "hold",
+) -> dict[str, Any]:
+    """Frames per second of the renderer (artists reused) and of a full redraw, side by side.
+
+    Runs one episode of ``steps`` steps (default the scenario's, 1000) of the two-agent env
+    (zero actions: the reference defender, no injection), then renders ``frames`` frames of the
+    episode so far at evenly spaced steps (the last at the full episode) both ways on the same
+    histories: "update" = :meth:`rhpc_env.envs.render.EpisodeRenderer.render` (one figure,
+    artists updated), "redraw" = clear the figure,
+    :func:`rhpc_env.envs.render.draw_episode`, draw the canvas (the former renderer). Returns
+    ``{"update_fps", "redraw_fps", "speedup", "update_fps_full", "redraw_fps_full",
+    "frame_shape", "frames", "steps"}`` (the ``*_full`` rates at the full episode only).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from rhpc_env.envs.parallel import RHPCParallelEnv
+    from rhpc_env.envs.render import DPI, FIGSIZE, draw_episode
+
+    env = RHPCParallelEnv(config, render_mode="rgb_array", predictor=predictor, info="minimal",
+                          **({} if steps is None else {"episode_steps": int(steps)}))
+    env.reset(seed=seed)
+    zeros = {a: np.zeros(env.action_space(a).shape, np.float32) for a in env.possible_agents}
+    while env.agents:
+        env.step(zeros)
+    renderer = env._renderer
+    history = list(renderer.history)
+    points = np.unique(np.linspace(1, len(history), max(1, int(frames))).astype(int))
+    names, labels, start_s = list(env.core.names), env.core.link_labels(), env.core.start_s
+
+    fig = Figure(figsize=FIGSIZE, dpi=DPI)
+    canvas = FigureCanvasAgg(fig)
+
+    def redraw(hist: list[dict[str, Any]]) -> np.ndarray:
+        fig.clear()
+        draw_episode(fig, hist, names, labels, start_s)
+        canvas.draw()
+        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+    def update(hist: list[dict[str, Any]]) -> np.ndarray:
+        renderer.history = hist
+        return renderer.render()
+
+    out: dict[str, Any] = {"frames": len(points), "steps": len(history) - 1}
+    for name, draw in (("update", update), ("redraw", redraw)):
+        draw(history[:1])  # warm-up: figure creation and font caches are not per frame
+        elapsed, last = [], None
+        for n in points:
+            t0 = time.perf_counter()
+            last = draw(history[:n])
+            elapsed.append(time.perf_counter() - t0)
+        out[f"{name}_fps"] = len(points) / sum(elapsed)
+        out[f"{name}_fps_full"] = 1.0 / elapsed[-1]
+        out[f"{name}_shape"] = last.shape
+    out["speedup"] = out["update_fps"] / out["redraw_fps"]
+    out["frame_shape"] = out.pop("update_shape")
+    out.pop("redraw_shape")
+    env.close()
+    return out
+
+
+def _print_render(result: dict[str, Any]) -> None:
+    print(f"render over {result['frames']} frames of a {result['steps']}-step episode "
+          f"(frame {result['frame_shape']}): update {result['update_fps']:.1f} fps "
+          f"(full episode {result['update_fps_full']:.1f}), redraw {result['redraw_fps']:.1f} "
+          f"fps (full episode {result['redraw_fps_full']:.1f}), x{result['speedup']:.1f}")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m rhpc_env.lab.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -508,6 +585,9 @@ def main(argv: list[str] | None = None) -> None:
     env.add_argument("--physics", choices=PHYSICS, default=ScenarioConfig.physics,
                      help=f"default {ScenarioConfig.physics}, the scenarios'")
     _dynamics_options(env)
+    render = sub.add_parser("render", help="frames per second of the renderer and a redraw")
+    render.add_argument("--frames", type=int, default=20, help="frames over the episode")
+    render.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     overrides = {k: getattr(args, k) for k in ("substeps", "scheme")
                  if getattr(args, k, None) is not None}
@@ -525,6 +605,12 @@ def main(argv: list[str] | None = None) -> None:
             print(json.dumps(rows))
         else:
             _print_core(rows)
+    elif args.which == "render":
+        result = bench_render(frames=args.frames)
+        if args.json:
+            print(json.dumps(result))
+        else:
+            _print_render(result)
     else:
         result = bench_env(args.steps, seed=args.seed, physics=args.physics, dynamics=overrides)
         if args.json:

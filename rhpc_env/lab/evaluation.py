@@ -17,9 +17,15 @@ Per seed (one episode each) it reports:
   never);
 * ``collapsed``: the episode ended in a power-flow failure.
 
+With ``alarm_counts``, also each episode's ``own_alarms`` (alarms on compromised links while
+injections act) and ``false_alarms`` (every other alarm).
+
 A *defender* is a name from :data:`DEFENDERS` (a protocol variant with the reference sigma) or
 ``rhpc-tuned`` with a trained defender model; an *attacker* is ``none``, a scripted attack name
-from ``configs/attacks`` or a trained attacker model (a path to an SB3 ``.zip``).
+from ``configs/attacks`` or a trained attacker model (a path to an SB3 ``.zip``). Either role
+may instead be played by a policy callable, observations (B, dim) -> actions (B, dim) (a
+trained RLlib module, :func:`rhpc_env.lab.rllib.deterministic_policy`, in self-play's final
+evaluation), scored by the same metrics.
 """
 
 from __future__ import annotations
@@ -190,11 +196,14 @@ def matchup_core(
                     attack_window=matchup.attacker != "none")
 
 
-def matchup_policies(core: RHPCCore, matchup: Matchup) -> tuple[Policy, Policy]:
+def matchup_policies(core: RHPCCore, matchup: Matchup, attacker: bool = True,
+                     defender: bool = True) -> tuple[Policy | None, Policy | None]:
     """(attacker, defender) of ``matchup`` on ``core``, each trained model loaded and checked
-    to fit its role's spaces (:func:`check_model_fits`)."""
-    return (_policy(core, "attacker", matchup.attacker, matchup.attacker_model),
-            _policy(core, "defender", matchup.defender, matchup.defender_model))
+    to fit its role's spaces (:func:`check_model_fits`); None for a role left out."""
+    return (_policy(core, "attacker", matchup.attacker, matchup.attacker_model)
+            if attacker else None,
+            _policy(core, "defender", matchup.defender, matchup.defender_model)
+            if defender else None)
 
 
 def evaluate(
@@ -202,14 +211,27 @@ def evaluate(
     seeds: Sequence[int],
     options: EnvOptions | None = None,
     episode_steps: int | None = None,
+    *,
+    attacker: Policy | None = None,
+    defender: Policy | None = None,
+    alarm_counts: bool = False,
 ) -> dict[str, np.ndarray]:
     """Run ``matchup`` once per seed (one batch) and return the per-seed metrics (module doc).
 
     A trained model's recorded env options (:func:`save_options`) override ``options`` for its
     role, so that it sees the observations and acts in the action space it was trained on.
+
+    ``attacker``, ``defender``: a policy callable (observations (B, dim) -> actions (B, dim),
+    such as a trained RLlib module's deterministic policy) that plays the role instead of the
+    matchup's named policy or model; the matchup's names still choose the defender's protocol
+    variant and whether the attack needs a step to act (not for ``"none"``). ``alarm_counts``:
+    also each episode's alarm counts, ``own_alarms`` (on compromised links while injections act,
+    ``alarm_rate``'s numerator) and ``false_alarms`` (every other alarm).
     """
     core = matchup_core(matchup, len(seeds), options, episode_steps)
-    attacker, defender = matchup_policies(core, matchup)
+    named = matchup_policies(core, matchup, attacker is None, defender is None)
+    attacker = named[0] if attacker is None else attacker
+    defender = named[1] if defender is None else defender
     for policy in (attacker, defender):
         if hasattr(policy, "reset"):
             policy.reset()
@@ -219,6 +241,7 @@ def evaluate(
     returns = {"defender": np.zeros(b), "attacker": np.zeros(b)}
     damage = np.zeros(b)
     own_alarms = np.zeros(b)
+    false_alarms = np.zeros(b)
     link_steps = np.zeros(b)
     first_alarm = np.full(b, np.nan)
     alive = np.ones(b, dtype=bool)
@@ -237,6 +260,7 @@ def evaluate(
         steps += live
         counted = alive & active
         own_alarms += np.where(counted, terms["own_alarms"], 0.0)
+        false_alarms += live * terms["false_alarms"]
         link_steps += np.where(counted, n_links, 0.0)
         t = (core.state.k[:b] - 1) * core.dt
         hit = counted & (terms["own_alarms"] > 0) & np.isnan(first_alarm)
@@ -244,7 +268,7 @@ def evaluate(
         alive &= ~terminated
     with np.errstate(invalid="ignore", divide="ignore"):
         alarm_rate = np.where(link_steps > 0, own_alarms / link_steps, np.nan)
-    return {
+    out = {
         "defender_return": returns["defender"],
         "attacker_return": returns["attacker"],
         "damage": damage / np.maximum(steps, 1),
@@ -252,6 +276,9 @@ def evaluate(
         "time_to_detect_s": first_alarm,
         "collapsed": ~alive,
     }
+    if alarm_counts:
+        out.update(own_alarms=own_alarms, false_alarms=false_alarms)
+    return out
 
 
 def summarise(result: dict[str, np.ndarray]) -> dict[str, float]:

@@ -26,6 +26,7 @@ import numpy as np
 
 from rhpc_env import metrics, sim
 from rhpc_env.config import ScenarioConfig, load_config
+from rhpc_env.cyber.attacks import first_attack_step
 
 SAT_TOL_MW = 1e-6
 RECOVERY_T_S = 4.0
@@ -90,7 +91,8 @@ class CaseRun:
 
     @property
     def attack_start(self) -> int:
-        return int(round(self.cfg.fdi.start_s / self.cfg.dt_s))
+        """The first attacked step (:func:`rhpc_env.cyber.attacks.first_attack_step`)."""
+        return first_attack_step(self.cfg.fdi.start_s, self.cfg.dt_s)
 
 
 def load_drop_s(cfg: ScenarioConfig) -> float:
