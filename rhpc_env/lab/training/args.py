@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any, NoReturn, TypeVar
 
 from rhpc_env.config import ConfigError, build_dataclass, read_yaml, resolve_path
-from rhpc_env.config.fields import Float, Int, Rule, check, ranged, refuse
+from rhpc_env.config.fields import Float, Int, check, ranged, refuse
 from rhpc_env.envs.core import EnvOptions
 from rhpc_env.envs.registration import GYM_IDS
 
@@ -68,22 +68,6 @@ LOG_STD = Float(-20, 2)
 MAX_ROLLOUT = 2**22
 """Most steps of one PPO rollout (``--n-steps * --num-envs``): SB3's rollout buffer holds every
 step's observation (1.6 GB at this size with 94 values)."""
-
-
-def Range(lo: float | None = None, hi: float | None = None, lo_open: bool = False,  # noqa: N802
-          hi_open: bool = False) -> Rule:
-    """A number in [lo, hi] (None: unbounded): the rule of a routine whose arguments still
-    list their ranges apart from the fields (:func:`check_ranges`); new code uses
-    :func:`~rhpc_env.config.fields.ranged`."""
-    return Float(lo, hi, low_open=lo_open, high_open=hi_open)
-
-
-def check_ranges(args: Any, rules: Mapping[str, Rule | tuple[Rule, ...]]) -> None:
-    """The field rules of ``rules`` (name -> a rule, or several that all hold) on ``args``,
-    refused in the one format, the field named by its flag."""
-    for name, rule in rules.items():
-        for part in rule if isinstance(rule, tuple) else (rule,):
-            part.check(flag(name), getattr(args, name))
 
 
 # --------------------------------------------------------------------------------------------
