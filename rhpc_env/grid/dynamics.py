@@ -456,15 +456,16 @@ def _run(
     packed = np.empty((batch, model.output_width))
     e = np.empty((batch, n_gfm), dtype=complex)
     flags = np.empty((batch, n_gfm + 1), dtype=np.bool_)
-    start = tuple(np.ascontiguousarray(a, dtype=float) for a in (
-        state.p_m_mw, state.q_m_mvar, state.delta_rad, state.p_gfl_mw, state.q_gfl_mvar,
-        state.v_0_pu)) + (np.ascontiguousarray(state.v, dtype=complex),)
-    inputs = tuple(np.ascontiguousarray(a, dtype=float) for a in (p_load, q_load, p_set, q_set))
+    real, c = float, np.ascontiguousarray  # (tuples written out: a generator costs per step)
+    start = (c(state.p_m_mw, real), c(state.q_m_mvar, real), c(state.delta_rad, real),
+             c(state.p_gfl_mw, real), c(state.q_gfl_mvar, real), c(state.v_0_pu, real),
+             c(state.v, complex))
+    inputs = (c(p_load, real), c(q_load, real), c(p_set, real), c(q_set, real))
     outputs = (new.p_m_mw, new.q_m_mvar, new.delta_rad, new.p_gfl_mw, new.q_gfl_mvar, new.v, e,
                packed, flags)
     its = _advance(start, inputs, n_sub, model.h_s, model.packed, outputs)
-    vm, va, p_dg, q_dg, p_pcc, q_pcc, p_loss, q_loss, f_coi, f_gfm, m_p, m_q = (
-        packed[:, c] for c in model.output_columns)
+    vm, va, p_dg, q_dg, p_pcc, q_pcc, p_loss, q_loss, f_coi, f_gfm, m_p, m_q = [
+        packed[:, c] for c in model.output_columns]
     return new, GridResult(
         vm_pu=vm, va_degree=va, p_dg_mw=p_dg, q_dg_mvar=q_dg, p_pcc_mw=p_pcc, q_pcc_mvar=q_pcc,
         p_loss_mw=p_loss, q_loss_mvar=q_loss, mismatch_p_mw=m_p, mismatch_q_mvar=m_q,
