@@ -122,3 +122,14 @@ def test_warm_start_needs_fewer_iterations(scenario):
     cold = solve(feeder, pl, ql, ps, qs)
     warm = solve(feeder, pl * 1.001, ql * 1.001, ps, qs, v_start=cold.v_complex)
     assert warm.converged[0] and warm.iterations < cold.iterations
+
+
+def test_the_powerflow_benchmark_refuses_fewer_points_than_one_batch(capsys):
+    """``bench powerflow --points N`` times batches of 256: fewer points is a clear usage error
+    (argparse's status 2, naming the flag and its range), not a division by zero."""
+    from rhpc_env.lab import bench
+
+    with pytest.raises(SystemExit) as caught:
+        bench.main(["powerflow", "--points", "10"])
+    assert caught.value.code == 2
+    assert f"--points must be an integer >= {bench.BATCH}" in capsys.readouterr().err

@@ -589,6 +589,9 @@ def main(argv: list[str] | None = None) -> None:
     render.add_argument("--frames", type=int, default=20, help="frames over the episode")
     render.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
+    if args.which == "powerflow" and args.points < BATCH:
+        parser.error(f"--points must be an integer >= {BATCH} (one batch of the B = {BATCH} "
+                     f"timing), got {args.points}")
     overrides = {k: getattr(args, k) for k in ("substeps", "scheme")
                  if getattr(args, k, None) is not None}
     warnings.filterwarnings("ignore", message=".*numba.*")
