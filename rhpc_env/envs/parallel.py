@@ -293,7 +293,10 @@ class RHPCParallelEnv(ParallelEnv):
       within v0: the LSTM's tanh and gate products and the power flow's Z-bus became
       machine-independent compiled code (trajectories move by float32 rounding, 1e-9 to 1e-7,
       and bit for bit the same on every BLAS kernel and CPU); the option ``blas_threads`` is
-      gone with the BLAS calls it limited (passing it says so).
+      gone with the BLAS calls it limited (passing it says so). Restructured within v0
+      (observations, rewards and trajectories bit for bit unchanged): an option's refusal is
+      a ``ConfigTypeError`` (a TypeError) or ``ConfigError`` (a ValueError) in the project's
+      one format, "NAME must be ALLOWED, got TYPE VALUE".
     """
 
     metadata = {
